@@ -1,0 +1,167 @@
+"""The embodiment e = (torso, front tibia, hind tibia): a named, validated type.
+
+Units are metres on the EAT paper's scale:
+
+* ``torso``: the paper's torso length.  The stock Mini Cheetah is 0.30.  It maps to the
+  hip-to-hip distance (abad pivot to abad pivot, stock 0.38 m) through calibration data
+  (``calibration/data/torso_mapping.json``), because that is the physical meaning the
+  torso spacers change.
+* ``front_tibia`` / ``hind_tibia``: knee axis to foot-sphere centre of the front (FR, FL)
+  and hind (HR, HL) shanks.  The stock shank is 0.195 m.
+
+See docs/embodiment.md for the full definition and the validity rules.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration import load_torso_mapping
+from sim_twin import robot
+
+#: physically meaningful ranges [m]; outside them the model is refused.
+TORSO_RANGE = (0.15, 0.45)
+TIBIA_RANGE = (0.10, 0.35)
+#: minimum clearance between front- and hind-leg segments in the worst gait pose [m].
+MIN_LEG_CLEARANCE = 0.04
+#: hip swing from the default pose used for the clearance check [rad].
+GAIT_SWING = 0.3
+
+
+class EmbodimentError(ValueError):
+    """An embodiment that cannot be built or simulated."""
+
+
+@dataclass(frozen=True, order=True)
+class Embodiment:
+    """Mini Cheetah body shape, paper scale, metres (see module docstring)."""
+
+    torso: float
+    front_tibia: float
+    hind_tibia: float
+
+    def __post_init__(self) -> None:
+        for name, value, (lo, hi) in (
+            ("torso", self.torso, TORSO_RANGE),
+            ("front_tibia", self.front_tibia, TIBIA_RANGE),
+            ("hind_tibia", self.hind_tibia, TIBIA_RANGE),
+        ):
+            if not np.isfinite(value):
+                raise EmbodimentError(f"{name} must be a finite length in metres, got {value!r}")
+            if not lo <= value <= hi:
+                raise EmbodimentError(
+                    f"{name} = {value:.3f} m is outside the physical range [{lo:.2f}, {hi:.2f}] m"
+                )
+        clearance = leg_clearance(self)
+        if clearance < MIN_LEG_CLEARANCE:
+            raise EmbodimentError(
+                f"front and hind legs would collide for {self}: clearance {clearance:.3f} m "
+                f"< {MIN_LEG_CLEARANCE:.3f} m (lengthen the torso or shorten the tibias)"
+            )
+
+    # --- construction -----------------------------------------------------------------
+    @classmethod
+    def parse(cls, text: str) -> Embodiment:
+        """Parse ``"T,F,H"`` (metres), e.g. ``"0.30,0.195,0.195"``."""
+        parts = [p.strip() for p in str(text).split(",")]
+        if len(parts) != 3:
+            raise EmbodimentError(f"embodiment must be 'TORSO,FRONT_TIBIA,HIND_TIBIA' in metres, got {text!r}")
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise EmbodimentError(f"embodiment values must be numbers in metres, got {text!r}") from None
+        return cls(*values)
+
+    @classmethod
+    def from_sequence(cls, values: Sequence[float]) -> Embodiment:
+        if len(values) != 3:
+            raise EmbodimentError(f"embodiment needs 3 values (torso, front tibia, hind tibia), got {values!r}")
+        return cls(*(float(v) for v in values))
+
+    # --- views --------------------------------------------------------------------------
+    def as_array(self) -> np.ndarray:
+        """(torso, front_tibia, hind_tibia) as float32, the policy's e vector."""
+        return np.array([self.torso, self.front_tibia, self.hind_tibia], dtype=np.float32)
+
+    def to_list(self) -> list[float]:
+        return [round(self.torso, 6), round(self.front_tibia, 6), round(self.hind_tibia, 6)]
+
+    @property
+    def hip_to_hip(self) -> float:
+        """Front-to-hind abad pivot distance [m], through the calibration mapping."""
+        return load_torso_mapping().hip_to_hip(self.torso)
+
+    @property
+    def shanks(self) -> np.ndarray:
+        """Per-leg shank length in leg order FR, FL, HR, HL [m]."""
+        f, h = self.front_tibia, self.hind_tibia
+        return np.array([f, f, h, h])
+
+    def hip_positions(self) -> np.ndarray:
+        """(4, 3) abad pivot positions in the trunk frame [m]."""
+        half = self.hip_to_hip / 2
+        return np.stack([robot.FRONT_SIGN * half, robot.SIDE_SIGN * robot.HIP_Y, np.zeros(4)], axis=1)
+
+    def __str__(self) -> str:
+        return f"{self.torso:g},{self.front_tibia:g},{self.hind_tibia:g}"
+
+
+def leg_clearance(e: Embodiment) -> float:
+    """Smallest distance between front and hind leg segments in a side view [m].
+
+    Checked in the worst sagittal gait pose: front hip swung 0.3 rad back, hind hip 0.3 rad
+    forward, knees at the default bend.  Legs of one side share the sagittal plane, so a
+    crossing here is a collision on the robot.
+    """
+    half = load_torso_mapping().hip_to_hip(e.torso) / 2
+    knee = robot.DEFAULT_POSE[2]
+
+    def segments(x0: float, hip: float, shank: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        hip_pt = np.array([x0, 0.0])
+        knee_pt = hip_pt + robot.THIGH_LINK * np.array([np.sin(hip), -np.cos(hip)])
+        foot_pt = knee_pt + shank * np.array([np.sin(hip + knee), -np.cos(hip + knee)])
+        return [(hip_pt, knee_pt), (knee_pt, foot_pt)]
+
+    front = segments(half, robot.DEFAULT_POSE[1] - GAIT_SWING, e.front_tibia)
+    hind = segments(-half, robot.DEFAULT_POSE[1] + GAIT_SWING, e.hind_tibia)
+    return min(_segment_distance(*a, *b) for a in front for b in hind)
+
+
+def _segment_distance(p0, p1, q0, q1) -> float:
+    """Minimum distance between 2-D segments p0-p1 and q0-q1 (sampled, exact enough for a check)."""
+    t = np.linspace(0.0, 1.0, 41)[:, None]
+    a = p0 + t * (p1 - p0)
+    b = q0 + t * (q1 - q0)
+    return float(np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)))
+
+
+STOCK = Embodiment(0.30, robot.STOCK_SHANK, robot.STOCK_SHANK)
+#: the paper's "original Mini Cheetah shape" on its own grid.
+PAPER_STOCK = Embodiment(0.30, 0.20, 0.20)
+
+
+def _product(torsos: Iterable[float], tibias: Iterable[float]) -> list[Embodiment]:
+    tibias = list(tibias)
+    return [Embodiment(t, f, h) for t, f, h in itertools.product(torsos, tibias, tibias)]
+
+
+#: named grids of the paper
+GRIDS = {
+    "paper27": lambda: _product((0.2, 0.3, 0.4), (0.2, 0.25, 0.3)),
+    "paper80": lambda: _product((0.2, 0.25, 0.3, 0.35, 0.4), (0.15, 0.2, 0.25, 0.3)),
+    "ld8": lambda: _product((0.2, 0.4), (0.2, 0.3)),
+}
+
+
+def parse_grid(spec: str) -> list[Embodiment]:
+    """A named grid (``paper27``, ``paper80``, ``ld8``) or shapes ``"T,F,H;T,F,H"``."""
+    if spec in GRIDS:
+        return GRIDS[spec]()
+    shapes = [s for s in spec.replace(" ", "").split(";") if s]
+    if not shapes:
+        raise EmbodimentError(f"grid must be one of {sorted(GRIDS)} or 'T,F,H;T,F,H', got {spec!r}")
+    return [Embodiment.parse(s) for s in shapes]

@@ -1,0 +1,104 @@
+"""The policy's inputs and outputs: the one observation builder and the one action map.
+
+The training environment, the onboard controller (``eat-deploy run``), evaluation and log
+replay all call these functions, so a policy sees bit-for-bit the same numbers in the
+twin, in training and on the robot.
+
+Observation (the EAT paper's state, legged_gym flat scales, robot joint order):
+
+====  =========================================  =====  =======
+ idx  block                                       dims  scale
+====  =========================================  =====  =======
+0-2   base linear velocity, body frame            3      2.0
+3-5   base angular velocity, body frame           3      0.25
+6-8   projected gravity (unit vector, body)       3      1.0
+9-20  joint position minus the default pose       12     1.0
+21-32 joint velocity                              12     0.05
+33-44 previous action (raw)                       12     1.0
+====  =========================================  =====  =======
+
+The paper's state has no velocity command: policies are trained for a fixed forward
+command (``FORWARD_COMMAND``), a project choice recorded in every dataset and checkpoint.
+An optional command block (vx, vy, yaw rate, scales 2, 2, 0.25) can be appended.
+
+Action a (12, raw network output) -> joint targets q_des = default + scale * a, with
+scale 0.25 and the abad joints at half that (rapid-locomotion ``hip_scale_reduction``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_twin import robot
+
+OBS_VERSION = 1
+OBS_LAYOUT = (
+    ("base_lin_vel", 3, 2.0),
+    ("base_ang_vel", 3, 0.25),
+    ("projected_gravity", 3, 1.0),
+    ("joint_pos", 12, 1.0),
+    ("joint_vel", 12, 0.05),
+    ("last_action", 12, 1.0),
+)
+OBS_DIM = sum(n for _, n, _ in OBS_LAYOUT)
+ACT_DIM = robot.NUM_JOINTS
+COMMAND_SCALE = np.array([2.0, 2.0, 0.25])
+#: the fixed forward command the experts are trained for [m/s, m/s, rad/s] (project choice)
+FORWARD_COMMAND = np.array([0.5, 0.0, 0.0])
+ACTION_SCALE = np.array([0.125, 0.25, 0.25] * robot.NUM_LEGS)
+ACTION_CLIP = 100.0
+OBS_CLIP = 100.0
+_SCALES = np.concatenate([np.full(n, s) for _, n, s in OBS_LAYOUT]).astype(np.float32)
+
+
+def layout_metadata(command: bool = False) -> dict:
+    """What a dataset or checkpoint records about its observations."""
+    return {
+        "obs_version": OBS_VERSION,
+        "obs_layout": [[name, n, s] for name, n, s in OBS_LAYOUT] + ([["command", 3, COMMAND_SCALE.tolist()]]
+                                                                      if command else []),
+        "obs_dim": OBS_DIM + (3 if command else 0),
+        "act_dim": ACT_DIM,
+        "action_scale": ACTION_SCALE.tolist(),
+        "default_pose": robot.DEFAULT_POSE.tolist(),
+        "joint_order": list(robot.JOINT_NAMES),
+        "forward_command": FORWARD_COMMAND.tolist(),
+    }
+
+
+def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Gravity direction (0, 0, -1) in the body frame for unit quaternions (..., 4) w, x, y, z."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    # third row of R(q), negated: R^T (0, 0, -1)
+    return -np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+
+
+def build_observation(
+    base_lin_vel: np.ndarray,
+    base_ang_vel: np.ndarray,
+    gravity: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    last_action: np.ndarray,
+    command: np.ndarray | None = None,
+) -> np.ndarray:
+    """The policy observation (..., 45) float32, or (..., 48) with a command block."""
+    raw = np.concatenate(
+        [base_lin_vel, base_ang_vel, gravity, np.asarray(q) - robot.DEFAULT_POSE, qd, last_action], axis=-1
+    )
+    obs = raw.astype(np.float32) * _SCALES
+    if command is not None:
+        cmd = np.broadcast_to(np.asarray(command) * COMMAND_SCALE, (*obs.shape[:-1], 3)).astype(np.float32)
+        obs = np.concatenate([obs, cmd], axis=-1)
+    return np.clip(obs, -OBS_CLIP, OBS_CLIP)
+
+
+def action_to_q_des(action: np.ndarray) -> np.ndarray:
+    """Joint position targets (..., 12) for a raw policy action (..., 12)."""
+    return robot.DEFAULT_POSE + ACTION_SCALE * np.clip(action, -ACTION_CLIP, ACTION_CLIP)
+
+
+def q_des_to_action(q_des: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`action_to_q_des` (within the clip), for log analysis."""
+    return (np.asarray(q_des) - robot.DEFAULT_POSE) / ACTION_SCALE

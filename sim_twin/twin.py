@@ -1,0 +1,263 @@
+"""One simulated Mini Cheetah: MuJoCo physics, the robot's actuation, the robot's sensors.
+
+:class:`Twin` knows nothing about LCM (that is :mod:`sim_twin.server`).  It evaluates the
+actuation law at *every physics step* from the latest command (after an optional command
+latency), and reports readings with the robot's semantics (see :class:`RobotState`).
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field, replace
+
+import mujoco
+import numpy as np
+
+from sim_twin import kinematics, robot
+from sim_twin.actuation import DEFAULT_PARAMS, ActuatorParams, joint_torque
+from sim_twin.embodiment import STOCK, Embodiment
+from sim_twin.model import DEFAULT_DT, FOOT_GEOMS, TRUNK_GEOM, build_model
+from sim_twin.policy_io import projected_gravity
+from sim_twin.terrain import FLAT, Terrain
+
+#: a tilt beyond this (angle between body z and world z) counts as a fall [rad]
+FALL_TILT = 1.0
+
+
+@dataclass
+class JointCommand:
+    """What the spine boards apply: tau = tau_ff + kp (q_des - q) + kd (qd_des - qd)."""
+
+    q_des: np.ndarray = field(default_factory=lambda: np.zeros(robot.NUM_JOINTS))
+    qd_des: np.ndarray = field(default_factory=lambda: np.zeros(robot.NUM_JOINTS))
+    kp: np.ndarray = field(default_factory=lambda: np.zeros(robot.NUM_JOINTS))
+    kd: np.ndarray = field(default_factory=lambda: np.zeros(robot.NUM_JOINTS))
+    tau_ff: np.ndarray = field(default_factory=lambda: np.zeros(robot.NUM_JOINTS))
+    enabled: bool = False
+
+    @classmethod
+    def spi_debug(cls, q_des, kp, kd) -> JointCommand:
+        """A ``spi_debug_cmd`` as MiniCheetahSpi_Controller applies it: qd_des and tau_ff are 0."""
+        f = lambda v: np.asarray(v, dtype=np.float64).reshape(robot.NUM_JOINTS).copy()  # noqa: E731
+        z = np.zeros(robot.NUM_JOINTS)
+        return cls(q_des=f(q_des), qd_des=z, kp=f(kp), kd=f(kd), tau_ff=z.copy(), enabled=True)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Seeded Gaussian sensor noise (standard deviations); Cheetah-Software sim defaults."""
+
+    gyro: float = 0.005
+    acc: float = 0.005
+    quat: float = 0.003
+    joint_q: float = 0.0
+    joint_qd: float = 0.0
+
+
+@dataclass
+class RobotState:
+    """Readings with the robot's semantics (what leg_control_data / state_estimator carry)."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    p: np.ndarray  # (12,) foot positions in the hip frames, leg formula
+    v: np.ndarray  # (12,) foot velocities J(q) qd
+    tau_est: np.ndarray  # command-derived torque estimate, unclamped (as on the Mini Cheetah)
+    position: np.ndarray  # world position, start xy and yaw removed
+    v_world: np.ndarray
+    v_body: np.ndarray
+    rpy: np.ndarray
+    omega_body: np.ndarray
+    omega_world: np.ndarray
+    quat: np.ndarray  # (w, x, y, z), start yaw removed
+    acc: np.ndarray  # IMU accelerometer [m/s^2], body frame
+
+
+def quat_to_rpy(q: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles (roll, pitch, yaw) of a (w, x, y, z) quaternion, as ``ori::quatToRPY``."""
+    w, x, y, z = q
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+class Twin:
+    """A Mini Cheetah in MuJoCo that behaves like the robot at the joint and sensor level."""
+
+    def __init__(
+        self,
+        embodiment: Embodiment = STOCK,
+        terrain: Terrain = FLAT,
+        dt: float = DEFAULT_DT,
+        latency_s: float = 0.0,
+        noise: SensorNoise | None = None,
+        seed: int = 0,
+        actuator: ActuatorParams = DEFAULT_PARAMS,
+    ) -> None:
+        self.dt = dt
+        self.latency_s = latency_s
+        self.noise = noise
+        self.actuator = actuator
+        self.rng = np.random.default_rng(seed)
+        self.embodiment = embodiment
+        self.terrain = terrain
+        self._pending: collections.deque[tuple[float, JointCommand]] = collections.deque()
+        self._build()
+        self.reset()
+
+    # --- model -------------------------------------------------------------------------
+    def _build(self) -> None:
+        self.model = build_model(self.embodiment, self.terrain, self.dt)
+        self.data = mujoco.MjData(self.model)
+        self._shanks = self.embodiment.shanks
+        self._trunk_geom = self.model.geom(TRUNK_GEOM).id
+        self._ground = {self.model.geom(n).id for n in ("floor", "platform") if _has_geom(self.model, n)}
+        self._foot_geoms = [self.model.geom(n).id for n in FOOT_GEOMS]
+        self._acc_adr = self.model.sensor("imu_acc").adr[0]
+
+    def set_embodiment(self, e: Embodiment) -> None:
+        """Rebuild the robot with another shape and reset it."""
+        self.embodiment = e
+        self._build()
+        self.reset()
+
+    def set_terrain(self, terrain: Terrain) -> None:
+        self.terrain = terrain
+        self._build()
+        self.reset()
+
+    def reset(self, keyframe: str = "default", qpos: np.ndarray | None = None) -> None:
+        """Back to a keyframe (``default`` pose standing, or ``stand``); legs disabled."""
+        mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key(keyframe).id)
+        if qpos is not None:
+            self.data.qpos[:] = qpos
+        mujoco.mj_forward(self.model, self.data)
+        self.command = JointCommand()
+        self._pending.clear()
+        self.physics_steps = 0
+        # the hardware's orientation estimator zeroes the first yaw reading; the position
+        # estimate starts at the start point
+        self._yaw0 = quat_to_rpy(self.data.qpos[3:7])[2]
+        self._unyaw = _yaw_quat(-self._yaw0)
+        self._xy0 = self.data.qpos[:2].copy()
+
+    # --- commands ------------------------------------------------------------------------
+    def set_command(self, command: JointCommand) -> None:
+        """Apply ``command`` from now (or after the configured latency)."""
+        if self.latency_s <= 0.0:
+            self.command = command
+        else:
+            self._pending.append((self.data.time + self.latency_s, command))
+
+    def push(self, dv_world: np.ndarray) -> None:
+        """Add a velocity to the base (a shove), world frame [m/s]."""
+        self.data.qvel[:3] += np.asarray(dv_world, dtype=np.float64)
+
+    # --- physics ---------------------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps, evaluating the actuation law before every step."""
+        d, c = self.data, None
+        for _ in range(n):
+            while self._pending and self._pending[0][0] <= d.time + 1e-12:
+                self.command = self._pending.popleft()[1]
+            c = self.command
+            if c.enabled:
+                d.ctrl[:] = joint_torque(
+                    d.qpos[7:], d.qvel[6:], c.q_des, c.qd_des, c.kp, c.kd, c.tau_ff, params=self.actuator
+                )
+            else:
+                d.ctrl[:] = 0.0
+            mujoco.mj_step(self.model, d)
+        self.physics_steps += n
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    # --- readings ----------------------------------------------------------------------------
+    def state(self) -> RobotState:
+        """Everything the robot would publish now, with its frames and conventions."""
+        d = self.data
+        q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
+        if self.noise is not None and (self.noise.joint_q or self.noise.joint_qd):
+            q += self.rng.normal(0.0, self.noise.joint_q, 12)
+            qd += self.rng.normal(0.0, self.noise.joint_qd, 12)
+        quat = _quat_mul(self._unyaw, d.qpos[3:7])
+        rot = _rotation(quat)
+        omega_body = d.qvel[3:6].copy()
+        acc = d.sensordata[self._acc_adr:self._acc_adr + 3].copy()
+        if self.noise is not None:
+            quat = quat + self.rng.normal(0.0, self.noise.quat, 4)
+            quat /= np.linalg.norm(quat)
+            omega_body += self.rng.normal(0.0, self.noise.gyro, 3)
+            acc += self.rng.normal(0.0, self.noise.acc, 3)
+        v_world = _rotation(self._unyaw) @ d.qvel[:3]
+        c = self.command
+        tau_est = c.tau_ff + c.kp * (c.q_des - q) + c.kd * (c.qd_des - qd) if c.enabled else np.zeros(12)
+        pos = d.qpos[:3].copy()
+        pos[:2] -= self._xy0
+        return RobotState(
+            q=q,
+            qd=qd,
+            p=kinematics.foot_position(q, self._shanks).reshape(12),
+            v=kinematics.foot_velocity(q, qd, self._shanks).reshape(12),
+            tau_est=tau_est,
+            position=_rotation(self._unyaw) @ pos,
+            v_world=v_world,
+            v_body=rot.T @ v_world,
+            rpy=quat_to_rpy(quat),
+            omega_body=omega_body,
+            omega_world=rot @ omega_body,
+            quat=quat,
+            acc=acc,
+        )
+
+    # --- ground truth --------------------------------------------------------------------------
+    @property
+    def base_position(self) -> np.ndarray:
+        """World position of the trunk (ground truth, not yaw-zeroed)."""
+        return self.data.qpos[:3].copy()
+
+    def trunk_contact(self) -> bool:
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom1[i], d.contact.geom2[i]
+            if self._trunk_geom in (g1, g2) and (g1 in self._ground or g2 in self._ground):
+                return True
+        return False
+
+    def fallen(self) -> bool:
+        """Trunk on the ground, or tilted beyond ``FALL_TILT``."""
+        up = -projected_gravity(self.data.qpos[3:7])[2]
+        return self.trunk_contact() or up < np.cos(FALL_TILT)
+
+    def with_params(self, **kw) -> Twin:
+        """A fresh twin with the same shape and terrain and some parameters replaced."""
+        args = dict(embodiment=self.embodiment, terrain=self.terrain, dt=self.dt, latency_s=self.latency_s,
+                    noise=self.noise, actuator=self.actuator)
+        args.update(kw)
+        return Twin(**args)
+
+
+def _has_geom(model: mujoco.MjModel, name: str) -> bool:
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) >= 0
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, a, b)
+    return out
+
+
+def _rotation(quat: np.ndarray) -> np.ndarray:
+    mat = np.empty(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
+__all__ = ["JointCommand", "RobotState", "SensorNoise", "Twin", "quat_to_rpy", "replace"]

@@ -1,9 +1,16 @@
 """The joint actuation law of the Mini Cheetah: spine-board PD, clamps, soft stops, motor.
 
-This is the one implementation used by the twin server (every physics step, from the
-latest command) and by the training environment (every substep, batched).  All arrays are
-``(..., 12)`` in robot order.  Joint viscous damping and dry friction are *not* here: they
-are properties of the MuJoCo joints (``sim_twin.model``), so they are never counted twice.
+One law, two evaluators that share every piece of it:
+
+* :func:`joint_torque`: the law in NumPy, batched ``(..., 12)``; the reference, and what a
+  Python loop can call every substep;
+* :class:`NativePD`: the same law programmed into MuJoCo's actuators so that MuJoCo
+  evaluates the PD at *every physics step* with no Python in the loop (the twin server's
+  hot path).  The velocity-dependent torque window (:func:`torque_window`) and the soft
+  stops are refreshed by :meth:`NativePD.update` at each controller tick.
+
+Joint viscous damping and dry friction are properties of the MuJoCo joints
+(``sim_twin.model``), so they are never counted twice.
 
 Per joint (Cheetah-Software ``SpineBoard::run`` then ``ActuatorModel::getTorque``):
 
@@ -11,14 +18,16 @@ Per joint (Cheetah-Software ``SpineBoard::run`` then ``ActuatorModel::getTorque`
 2. soft stop: beyond |q_abad| > 1.5 or |q_hip| > 5 rad the PD is replaced by
    100 (limit - q) - 0.4 qd + tau_ff (no knee stop)
 3. spine clamp: +-17 / 17 / 26 N m when enabled, +-6 in "wimp" mode, 0 when disabled
-4. motor: current for tau, plus back-EMF 2 Kt N qd, saturated at the 24 V battery, and the
-   rotor torque limit 3 N m (18 / 18 / 28 N m at the joint).
+4. motor: the current for tau plus the back-EMF 2 Kt N qd must fit the 24 V battery, and
+   the rotor torque is limited to 3 N m (18 / 18 / 28 N m at the joint).  Steps 3 and 4
+   together clamp tau into a window that depends on qd: :func:`torque_window`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
 from sim_twin import robot
@@ -37,31 +46,56 @@ class ActuatorParams:
     battery_v: float = robot.BATTERY_V
     back_emf: bool = True
 
-    def __post_init__(self) -> None:
-        # precomputed motor constants of step 4, per joint
-        n = robot.GEAR_RATIO
-        kt = 1.5 * robot.MOTOR_KT
-        object.__setattr__(self, "_torque_per_volt", n * kt / robot.MOTOR_R)
-        object.__setattr__(self, "_emf_per_speed", 2.0 * robot.MOTOR_KT * n)
-        object.__setattr__(self, "_motor_limit", n * robot.MOTOR_TAU_MAX)
+    #: N 1.5 Kt / R: joint torque per volt across the winding
+    torque_per_volt = robot.GEAR_RATIO * 1.5 * robot.MOTOR_KT / robot.MOTOR_R
+    #: 2 Kt N: back-EMF volts per joint rad/s
+    emf_per_speed = 2.0 * robot.MOTOR_KT * robot.GEAR_RATIO
+    #: rotor torque limit at the joint
+    motor_limit = robot.GEAR_RATIO * robot.MOTOR_TAU_MAX
 
 
 DEFAULT_PARAMS = ActuatorParams()
 
 
-def _clip(x: np.ndarray, limit) -> np.ndarray:
-    """Symmetric clip; np.minimum/np.maximum are ~5x faster than np.clip on 12-vectors."""
-    return np.maximum(np.minimum(x, limit), -limit)
+def torque_window(
+    qd: np.ndarray,
+    params: ActuatorParams = DEFAULT_PARAMS,
+    enabled: bool | np.ndarray = True,
+    wimp: bool | np.ndarray = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) joint torque the spine and motor let through at joint speed qd (steps 3-4).
 
-
-def motor_torque(tau_des: np.ndarray, qd: np.ndarray, params: ActuatorParams = DEFAULT_PARAMS) -> np.ndarray:
-    """Joint torque the motor delivers for a desired torque at joint speed qd (ActuatorModel)."""
+    The motor clips v = tau / torque_per_volt + emf to +-V and returns torque_per_volt (v - emf),
+    i.e. it clamps tau into [torque_per_volt (-V - emf), torque_per_volt (V - emf)]; then the
+    rotor limit applies.  Composed with the spine clamp this is one window.
+    """
+    if enabled is True and wimp is False:
+        spine = params.torque_limit
+    else:
+        spine = np.where(wimp, WIMP_TORQUE_LIMIT, params.torque_limit)
+        spine = spine * (np.asarray(enabled, dtype=float)[..., None] if np.ndim(enabled) else float(enabled))
+    mlim = params.motor_limit
     if not params.back_emf:
-        return _clip(tau_des, params._motor_limit)
-    emf = params._emf_per_speed * qd
-    # v = i R + e with i = tau / (N 1.5 Kt)  <=>  v = tau / torque_per_volt + e
-    v = _clip(tau_des / params._torque_per_volt + emf, params.battery_v)
-    return _clip(params._torque_per_volt * (v - emf), params._motor_limit)
+        lim = np.minimum(spine, mlim)
+        return -lim, lim
+    tpv = params.torque_per_volt
+    emf_torque = (tpv * params.emf_per_speed) * qd
+    stall = tpv * params.battery_v
+    # motor output for tau -> +inf and -inf, each limited by the rotor torque
+    top = np.maximum(np.minimum(stall - emf_torque, mlim), -mlim)
+    bottom = np.maximum(np.minimum(-stall - emf_torque, mlim), -mlim)
+    # motor(spine_clip(tau)): the spine window first, then the motor's monotone saturation
+    return np.minimum(np.maximum(-spine, bottom), top), np.minimum(np.maximum(spine, bottom), top)
+
+
+def pd_torque(q, qd, q_des, qd_des, kp, kd, tau_ff, params: ActuatorParams = DEFAULT_PARAMS) -> np.ndarray:
+    """Steps 1-2: the spine board's PD, or the soft-stop spring beyond a stop."""
+    tau = tau_ff + params.kp_scale * kp * (q_des - q) + params.kd_scale * kd * (qd_des - qd)
+    beyond = np.abs(q) > robot.SOFT_STOP
+    if beyond.any():
+        soft = robot.SOFT_STOP_KP * (np.sign(q) * _FINITE_STOP - q) - robot.SOFT_STOP_KD * qd + tau_ff
+        tau = np.where(beyond, soft, tau)
+    return tau
 
 
 def joint_torque(
@@ -76,16 +110,67 @@ def joint_torque(
     wimp: bool | np.ndarray = False,
     params: ActuatorParams = DEFAULT_PARAMS,
 ) -> np.ndarray:
-    """Torque applied at the joints for one PD command (see module docstring)."""
-    tau = tau_ff + params.kp_scale * kp * (q_des - q) + params.kd_scale * kd * (qd_des - qd)
-    beyond = np.abs(q) > robot.SOFT_STOP
-    if beyond.any():
-        stop = np.sign(q) * _FINITE_STOP
-        soft = robot.SOFT_STOP_KP * (stop - q) - robot.SOFT_STOP_KD * qd + tau_ff
-        tau = np.where(beyond, soft, tau)
-    if enabled is True and wimp is False:
-        limit = params.torque_limit
-    else:
-        limit = np.where(wimp, WIMP_TORQUE_LIMIT, params.torque_limit)
-        limit = limit * np.asarray(enabled, dtype=float)[..., None] if np.ndim(enabled) else limit * enabled
-    return motor_torque(_clip(tau, limit), qd, params)
+    """Torque applied at the joints for one PD command (steps 1-4)."""
+    lo, hi = torque_window(qd, params, enabled, wimp)
+    return np.minimum(np.maximum(pd_torque(q, qd, q_des, qd_des, kp, kd, tau_ff, params), lo), hi)
+
+
+class NativePD:
+    """The law of :func:`joint_torque`, evaluated by MuJoCo at every physics step.
+
+    The model's actuators (``sim_twin.model``) are affine: force = ctrl + b1 q + b2 qd,
+    clamped to ``actuator_forcerange``.  A command sets ctrl = kp q_des + kd qd_des + tau_ff,
+    b1 = -kp, b2 = -kd (steps 1); :meth:`update` sets the force range to
+    :func:`torque_window` at the current speed (steps 3-4) and swaps in the soft-stop spring
+    for joints beyond a stop (step 2).  Call :meth:`update` once per controller tick.
+    """
+
+    def __init__(self, model: mujoco.MjModel, params: ActuatorParams = DEFAULT_PARAMS) -> None:
+        self.model = model
+        self.params = params
+        self._range = model.actuator_forcerange  # a live view into the model
+        # below these speeds the window is the constant spine/motor clamp (no back-EMF effect)
+        p = params
+        lim = np.minimum(p.torque_limit, p.motor_limit)
+        self._corner = (p.torque_per_volt * p.battery_v - lim) / (p.torque_per_volt * p.emf_per_speed) \
+            if p.back_emf else np.full(12, np.inf)
+        self.set_command(np.zeros(12), np.zeros(12), np.zeros(12), np.zeros(12), np.zeros(12), enabled=False)
+
+    def set_command(self, q_des, qd_des, kp, kd, tau_ff, enabled: bool = True, wimp: bool = False) -> None:
+        p = self.params
+        self._kp = p.kp_scale * np.asarray(kp, dtype=np.float64)
+        self._kd = p.kd_scale * np.asarray(kd, dtype=np.float64)
+        self._q_des = np.asarray(q_des, dtype=np.float64)
+        self._ctrl = self._kp * self._q_des + self._kd * np.asarray(qd_des) + np.asarray(tau_ff)
+        self._tau_ff = np.asarray(tau_ff, dtype=np.float64)
+        self.enabled, self.wimp = enabled, wimp
+        self._soft = np.zeros(12, dtype=bool)
+        self._window_is_static = False
+        self._write_gains()
+
+    def _write_gains(self) -> None:
+        m = self.model
+        kp = np.where(self._soft, robot.SOFT_STOP_KP, self._kp)
+        kd = np.where(self._soft, robot.SOFT_STOP_KD, self._kd)
+        m.actuator_biasprm[:, 1] = -kp
+        m.actuator_biasprm[:, 2] = -kd
+        self._ctrl_now = np.where(self._soft, robot.SOFT_STOP_KP * self._stop + self._tau_ff, self._ctrl) \
+            if self._soft.any() else self._ctrl
+
+    def update(self, data: mujoco.MjData) -> None:
+        """Refresh the velocity-dependent torque window and the soft stops; write ctrl."""
+        q, qd = data.qpos[7:], data.qvel[6:]
+        beyond = np.abs(q) > robot.SOFT_STOP
+        if beyond.any() or self._soft.any():
+            if not np.array_equal(beyond, self._soft):
+                self._soft = beyond
+                self._stop = np.sign(q) * _FINITE_STOP
+                self._write_gains()
+        slow = (np.abs(qd) < self._corner).all()
+        if not (slow and self._window_is_static):
+            # above a corner speed the battery voltage narrows the window
+            lo, hi = torque_window(qd, self.params, self.enabled, self.wimp)
+            self._range[:, 0] = lo
+            self._range[:, 1] = hi
+            self._window_is_static = slow
+        data.ctrl[:] = self._ctrl_now

@@ -190,9 +190,13 @@ def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAU
 
     for i, joint in enumerate(robot.JOINT_NAMES):
         limit = float(robot.SPINE_TORQUE_LIMIT[i])
+        # affine actuator: force = ctrl + b1 q + b2 qd, clamped; with b = 0 a plain torque motor.
+        # sim_twin.actuation.NativePD programs it with the robot's PD law.
         spec.add_actuator(
             name=joint, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT,
-            ctrllimited=True, ctrlrange=[-limit, limit],
+            gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[1.0] + [0.0] * 9,
+            biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0.0] * 10,
+            ctrllimited=False, forcelimited=True, forcerange=[-limit, limit],
         )
     spec.add_sensor(name="imu_acc", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu")

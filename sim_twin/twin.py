@@ -8,20 +8,26 @@ latency), and reports readings with the robot's semantics (see :class:`RobotStat
 from __future__ import annotations
 
 import collections
+import math
 from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
 
 from sim_twin import kinematics, robot
-from sim_twin.actuation import DEFAULT_PARAMS, ActuatorParams, joint_torque
+from sim_twin.actuation import DEFAULT_PARAMS, ActuatorParams, NativePD
 from sim_twin.embodiment import STOCK, Embodiment
-from sim_twin.model import DEFAULT_DT, FOOT_GEOMS, TRUNK_GEOM, build_model
+from sim_twin.model import FOOT_GEOMS, TRUNK_GEOM, build_model
 from sim_twin.policy_io import projected_gravity
 from sim_twin.terrain import FLAT, Terrain
 
 #: a tilt beyond this (angle between body z and world z) counts as a fall [rad]
 FALL_TILT = 1.0
+#: physics step of the twin [s]: 4 kHz, so MuJoCo evaluates the PD 8x per controller tick,
+#: closer to the motor boards' own fast PD loop than one evaluation per tick
+TWIN_DT = 0.00025
+#: the robot's controller / SPI tick [s]: commands are taken and the torque window refreshed
+CONTROL_TICK = 0.002
 
 
 @dataclass
@@ -75,10 +81,10 @@ class RobotState:
 
 def quat_to_rpy(q: np.ndarray) -> np.ndarray:
     """ZYX Euler angles (roll, pitch, yaw) of a (w, x, y, z) quaternion, as ``ori::quatToRPY``."""
-    w, x, y, z = q
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(min(1.0, max(-1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
 
 
@@ -93,7 +99,7 @@ class Twin:
         self,
         embodiment: Embodiment = STOCK,
         terrain: Terrain = FLAT,
-        dt: float = DEFAULT_DT,
+        dt: float = TWIN_DT,
         latency_s: float = 0.0,
         noise: SensorNoise | None = None,
         seed: int = 0,
@@ -119,6 +125,8 @@ class Twin:
         self._ground = {self.model.geom(n).id for n in ("floor", "platform") if _has_geom(self.model, n)}
         self._foot_geoms = [self.model.geom(n).id for n in FOOT_GEOMS]
         self._acc_adr = self.model.sensor("imu_acc").adr[0]
+        self._control_every = max(1, round(CONTROL_TICK / self.dt))
+        self._pd = NativePD(self.model, self.actuator)
 
     def set_embodiment(self, e: Embodiment) -> None:
         """Rebuild the robot with another shape and reset it."""
@@ -138,21 +146,24 @@ class Twin:
             self.data.qpos[:] = qpos
         mujoco.mj_forward(self.model, self.data)
         self.command = JointCommand()
+        self._apply(self.command)
         self._pending.clear()
         self.physics_steps = 0
         # the hardware's orientation estimator zeroes the first yaw reading; the position
         # estimate starts at the start point
         self._yaw0 = quat_to_rpy(self.data.qpos[3:7])[2]
         self._unyaw = _yaw_quat(-self._yaw0)
+        self._unyaw_rot = _rotation(self._unyaw)
         self._xy0 = self.data.qpos[:2].copy()
 
     # --- commands ------------------------------------------------------------------------
     def set_command(self, command: JointCommand) -> None:
-        """Apply ``command`` from now (or after the configured latency)."""
-        if self.latency_s <= 0.0:
-            self.command = command
-        else:
-            self._pending.append((self.data.time + self.latency_s, command))
+        """Apply ``command`` from the next controller tick (after the configured latency)."""
+        self._pending.append((self.data.time + self.latency_s, command))
+
+    def _apply(self, c: JointCommand) -> None:
+        self.command = c
+        self._pd.set_command(c.q_des, c.qd_des, c.kp, c.kd, c.tau_ff, enabled=c.enabled)
 
     def push(self, dv_world: np.ndarray) -> None:
         """Add a velocity to the base (a shove), world frame [m/s]."""
@@ -160,20 +171,26 @@ class Twin:
 
     # --- physics ---------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` physics steps, evaluating the actuation law before every step."""
-        d, c = self.data, None
-        for _ in range(n):
-            while self._pending and self._pending[0][0] <= d.time + 1e-12:
-                self.command = self._pending.popleft()[1]
-            c = self.command
-            if c.enabled:
-                d.ctrl[:] = joint_torque(
-                    d.qpos[7:], d.qvel[6:], c.q_des, c.qd_des, c.kp, c.kd, c.tau_ff, params=self.actuator
-                )
-            else:
-                d.ctrl[:] = 0.0
-            mujoco.mj_step(self.model, d)
-        self.physics_steps += n
+        """Advance ``n`` physics steps.
+
+        MuJoCo evaluates the PD law at every physics step (:class:`NativePD`); at each
+        controller tick (2 ms, as the robot) the latest due command is taken and the
+        speed-dependent torque window and soft stops are refreshed.
+        """
+        d, every = self.data, self._control_every
+        while n > 0:
+            if self.physics_steps % every == 0:
+                due = None
+                while self._pending and self._pending[0][0] <= d.time + 1e-9:
+                    due = self._pending.popleft()[1]
+                if due is not None:
+                    self._apply(due)
+                self._pd.update(d)
+            k = min(n, every - self.physics_steps % every)
+            for _ in range(k):  # a short loop beats mj_step(nstep=k): ~10 us less per call
+                mujoco.mj_step(self.model, d)
+            self.physics_steps += k
+            n -= k
 
     @property
     def time(self) -> float:
@@ -182,32 +199,33 @@ class Twin:
     # --- readings ----------------------------------------------------------------------------
     def state(self) -> RobotState:
         """Everything the robot would publish now, with its frames and conventions."""
-        d = self.data
+        d, noise = self.data, self.noise
         q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
-        if self.noise is not None and (self.noise.joint_q or self.noise.joint_qd):
-            q += self.rng.normal(0.0, self.noise.joint_q, 12)
-            qd += self.rng.normal(0.0, self.noise.joint_qd, 12)
-        quat = _quat_mul(self._unyaw, d.qpos[3:7])
-        rot = _rotation(quat)
         omega_body = d.qvel[3:6].copy()
         acc = d.sensordata[self._acc_adr:self._acc_adr + 3].copy()
-        if self.noise is not None:
-            quat = quat + self.rng.normal(0.0, self.noise.quat, 4)
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(quat, self._unyaw, d.qpos[3:7])
+        if noise is not None:
+            q += self.rng.normal(0.0, noise.joint_q, 12)
+            qd += self.rng.normal(0.0, noise.joint_qd, 12)
+            quat += self.rng.normal(0.0, noise.quat, 4)
             quat /= np.linalg.norm(quat)
-            omega_body += self.rng.normal(0.0, self.noise.gyro, 3)
-            acc += self.rng.normal(0.0, self.noise.acc, 3)
-        v_world = _rotation(self._unyaw) @ d.qvel[:3]
-        c = self.command
-        tau_est = c.tau_ff + c.kp * (c.q_des - q) + c.kd * (c.qd_des - qd) if c.enabled else np.zeros(12)
+            omega_body += self.rng.normal(0.0, noise.gyro, 3)
+            acc += self.rng.normal(0.0, noise.acc, 3)
+        rot = _rotation(quat)
+        v_world = self._unyaw_rot @ d.qvel[:3]
         pos = d.qpos[:3].copy()
         pos[:2] -= self._xy0
+        c = self.command
+        tau_est = c.tau_ff + c.kp * (c.q_des - q) + c.kd * (c.qd_des - qd) if c.enabled else np.zeros(12)
+        p, v = kinematics.foot_state(q, qd, self._shanks)
         return RobotState(
             q=q,
             qd=qd,
-            p=kinematics.foot_position(q, self._shanks).reshape(12),
-            v=kinematics.foot_velocity(q, qd, self._shanks).reshape(12),
+            p=p.reshape(12),
+            v=v.reshape(12),
             tau_est=tau_est,
-            position=_rotation(self._unyaw) @ pos,
+            position=self._unyaw_rot @ pos,
             v_world=v_world,
             v_body=rot.T @ v_world,
             rpy=quat_to_rpy(quat),
@@ -216,6 +234,19 @@ class Twin:
             quat=quat,
             acc=acc,
         )
+
+    def imu(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """MicroStrain readings: quat (w, x, y, z), rpy, body rates, accelerometer [m/s^2]."""
+        d = self.data
+        quat = d.qpos[3:7].copy()
+        omega = d.qvel[3:6].copy()
+        acc = d.sensordata[self._acc_adr:self._acc_adr + 3].copy()
+        if self.noise is not None:
+            quat += self.rng.normal(0.0, self.noise.quat, 4)
+            quat /= np.linalg.norm(quat)
+            omega += self.rng.normal(0.0, self.noise.gyro, 3)
+            acc += self.rng.normal(0.0, self.noise.acc, 3)
+        return quat, quat_to_rpy(quat), omega, acc
 
     # --- ground truth --------------------------------------------------------------------------
     @property

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``eat-deploy bench``: each returns a dict of measured figures."""

@@ -1,0 +1,123 @@
+"""``eat-deploy twin`` (the LCM twin server) and ``eat-deploy bench twin``."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eat_deploy.errors import UserError
+
+ROBOT_URL = "udpm://239.255.76.67:7667?ttl=255"
+
+
+def _parse_embodiment(text: str):
+    from sim_twin.embodiment import Embodiment, EmbodimentError
+
+    try:
+        return Embodiment.parse(text)
+    except EmbodimentError as exc:
+        raise UserError(str(exc)) from None
+
+
+def twin(
+    embodiment: Annotated[str, typer.Option(help="T,F,H in metres (torso, front tibia, hind tibia).")] = "0.30,0.195,0.195",
+    terrain: Annotated[str, typer.Option(help="flat or step (a step down ahead of the robot).")] = "flat",
+    step_height: Annotated[float, typer.Option(help="Step height [m] for --terrain step.")] = 0.10,
+    step_distance: Annotated[float, typer.Option(help="Distance from the start to the step edge [m].")] = 0.5,
+    friction: Annotated[float, typer.Option(help="Ground friction coefficient.")] = 1.0,
+    lcm_url: Annotated[str | None, typer.Option(help="LCM URL; default $LCM_DEFAULT_URL, else LCM's host-only "
+                                                "default (udpm, ttl=0).")] = None,
+    seconds: Annotated[float | None, typer.Option(help="Stop after this much simulated time.")] = None,
+    realtime: Annotated[bool, typer.Option("--realtime/--free-run", help="Pace to the wall clock, or run free.")] = True,
+    lockstep: Annotated[bool, typer.Option(help="Deterministic: simulate 20 ms, publish eat_twin_status, wait for "
+                                           "the controller's command.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the sensor noise.")] = 0,
+    noise: Annotated[bool, typer.Option(help="Add Cheetah-Software's IMU noise.")] = False,
+    latency_ms: Annotated[float, typer.Option(help="Command latency [ms].")] = 0.0,
+    dt: Annotated[float | None, typer.Option(help="Physics step [s] (default 0.00025).")] = None,
+    params: Annotated[Path | None, typer.Option(help="Twin parameter file from `eat-deploy calibrate twin`.")] = None,
+    record: Annotated[Path | None, typer.Option(help="Write every message in and out to this LCM log.")] = None,
+    viewer: Annotated[bool, typer.Option(help="Open the MuJoCo viewer (needs a display).")] = False,
+    quiet: Annotated[bool, typer.Option(help="No status line.")] = False,
+) -> None:
+    """Run the MuJoCo twin behind the Mini Cheetah's LCM channels (headless by default)."""
+    from rich.console import Console
+
+    from sim_twin.server import TwinServer, lcm_instance
+    from sim_twin.terrain import Terrain
+    from sim_twin.twin import TWIN_DT, SensorNoise, Twin
+
+    e = _parse_embodiment(embodiment)
+    try:
+        ground = Terrain(terrain, step_height, step_distance, friction)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    kwargs = {}
+    if params is not None:
+        from sim_twin.twin_params import load_twin_params
+
+        kwargs = load_twin_params(params)
+    sim = Twin(e, ground, dt=dt or TWIN_DT, latency_s=kwargs.pop("latency_s", latency_ms / 1000.0),
+               noise=SensorNoise() if noise else None, seed=seed, **kwargs)
+    url = lcm_url or os.environ.get("LCM_DEFAULT_URL")
+    lc = lcm_instance(url)
+    server = TwinServer(sim, lc, record=record)
+    console = Console(stderr=True, highlight=False)
+    pacing = "lockstep" if lockstep else ("realtime" if realtime else "free")
+    if not quiet:
+        console.print(f"twin: embodiment {e}, terrain {terrain}, {pacing}, dt {sim.dt:g} s, "
+                      f"LCM {url or 'default (udpm ttl=0)'}")
+
+    def status(srv: TwinServer, elapsed: float) -> None:
+        if not quiet:
+            console.print(f"\rsim {srv.twin.time:7.2f} s  rtf {srv.rtf:5.2f}  commands {srv.stats.commands}"
+                          f"  {'FALLEN' if srv.twin.fallen() else ''}", end="")
+
+    viewer_handle = None
+    if viewer:
+        try:
+            import mujoco.viewer
+
+            viewer_handle = mujoco.viewer.launch_passive(sim.model, sim.data)
+        except Exception as exc:  # no display, no OpenGL
+            raise UserError(f"cannot open the MuJoCo viewer ({exc}); run headless without --viewer") from None
+
+        def status(srv: TwinServer, elapsed: float, _inner=status) -> None:  # noqa: F811
+            _inner(srv, elapsed)
+            viewer_handle.sync()
+
+    try:
+        server.run(seconds=seconds, pacing=pacing, on_tick=status)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+        if viewer_handle is not None:
+            viewer_handle.close()
+    if not quiet:
+        console.print(f"\ntwin: stopped at sim {sim.time:.2f} s, {server.stats.commands} commands, "
+                      f"{server.stats.bad_commands} rejected" + (f", log {record}" if record else ""))
+
+
+def bench_twin(
+    seconds: Annotated[float, typer.Option(help="Simulated seconds per measurement.")] = 10.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Real-time factor of the twin server loop (PD every step, robot publishing rates), one core."""
+    from eat_deploy.bench.twin import measure
+
+    result = measure(seconds)
+    if json_out:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>22}: {v}")
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.command("twin")(twin)
+    bench_app.command("twin")(bench_twin)

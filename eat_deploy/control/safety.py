@@ -1,0 +1,189 @@
+"""THE safety limits and checks of the onboard controller (``eat-deploy run`` and ``demo``).
+
+Every number the controller uses to decide "this is not safe" lives here, with its reason.
+The robot side (stock ``MiniCheetahSpi_Controller`` on ``spi_debug_cmd``) checks nothing
+but the spine torque clamp and **holds the last command forever**, so these checks are the
+only ones between a bad policy output and the motors.
+
+Limits
+------
+
+=====================  ==============  =====================================================
+limit                  value           reason
+=====================  ==============  =====================================================
+state staleness        50 ms           25 state periods at 500 Hz, 2.5 policy periods; a
+                                       sender that stops is caught after 50 ms and the
+                                       damping command goes out at once (not at the next
+                                       policy tick)
+lock-step staleness    1.0 s           ``--lockstep``: the twin waits for us and may run
+                                       slower than real time on a loaded machine
+tilt                   0.5 rad         \\|roll\\| or \\|pitch\\| >= 0.5 rad, the MIT
+                                       ``SafetyChecker`` value (reference sheet 8.2); gates
+                                       the start (refuse) and trips the run (damping)
+action range           \\|a\\| <= 25     raw network output; 25 x 0.25 rad = 6.25 rad, beyond
+                                       every joint's range: such an output is a broken
+                                       policy, not a gait.  NaN/Inf are always rejected
+q_des joint limits     see JOINT_*     targets are clamped (not rejected) into the range
+                                       the legs reach without self-collision
+q_des step             0.4 rad/step    per 20 ms policy step (20 rad/s, half the 40 rad/s
+                                       no-load joint speed); targets are rate-limited, not
+                                       rejected
+damping                kp 0, kd 1.0    damping-only stop (``edampCommand``-like): the
+                                       robot sinks slowly; 1.0 N m s/rad is twice the policy
+                                       kd, 10 N m at 10 rad/s, under the spine clamp
+=====================  ==============  =====================================================
+
+Joint limits for targets (robot order abad, hip, knee; robot sign convention): abad
++-1.0 rad (spine soft stop is 1.5), hip +-2.6 rad (URDF thigh range), knee
+[0.2, 2.7] rad (2.7 = the fold pose; the knee has no spine soft stop at all, so a
+negative, hyper-extended target is clamped here).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_twin import robot
+from sim_twin.embodiment import Embodiment
+
+# --- limits ----------------------------------------------------------------------------------------
+STALE_TIMEOUT_S = 0.050
+LOCKSTEP_STALE_TIMEOUT_S = 1.0
+TILT_LIMIT_RAD = 0.5
+ACTION_LIMIT = 25.0
+JOINT_LOWER = np.array([-1.0, -2.6, 0.2] * robot.NUM_LEGS)
+JOINT_UPPER = np.array([1.0, 2.6, 2.7] * robot.NUM_LEGS)
+MAX_TARGET_STEP_RAD = 0.4
+DAMPING_KD = 1.0
+#: gains while standing up, holding the stand and running the policy (reference sheet 10.2)
+POLICY_KP = robot.POLICY_KP
+POLICY_KD = robot.POLICY_KD
+
+
+class SafetyEvent(enum.IntEnum):
+    """The ``eat_telemetry_t.safety_event`` codes (lcm_types/lcm/eat_telemetry_t.lcm)."""
+
+    NONE = 0
+    STALE_STATE = 1
+    TILT = 2
+    JOINT_POSITION_LIMIT = 3
+    JOINT_VELOCITY_LIMIT = 4
+    NON_FINITE = 5
+    TARGET_STEP_LIMIT = 6
+    INFERENCE_OVERRUN = 7
+    OPERATOR_STOP = 8
+    SEQUENCE_ERROR = 9
+    DISTANCE_LIMIT = 10
+
+    @property
+    def label(self) -> str:
+        return self.name.lower().replace("_", " ")
+
+
+@dataclass(frozen=True)
+class Check:
+    """The outcome of one check: ``event`` NONE means OK; ``detail`` says why otherwise."""
+
+    event: SafetyEvent = SafetyEvent.NONE
+    detail: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.event == SafetyEvent.NONE
+
+
+OK = Check()
+
+
+# --- checks ----------------------------------------------------------------------------------------
+def check_staleness(now: float, received_at: float | None, timeout: float = STALE_TIMEOUT_S,
+                    what: str = "state") -> Check:
+    """Stale if nothing was ever received, or the last message is older than ``timeout`` [s]."""
+    if received_at is None:
+        return Check(SafetyEvent.STALE_STATE, f"no {what} received")
+    age = now - received_at
+    if age > timeout:
+        return Check(SafetyEvent.STALE_STATE, f"{what} is {age * 1e3:.0f} ms old (limit {timeout * 1e3:.0f} ms)")
+    return OK
+
+
+def check_tilt(rpy: np.ndarray, limit: float = TILT_LIMIT_RAD) -> Check:
+    """Tilt trip: |roll| or |pitch| >= limit (MIT SafetyChecker); non-finite angles trip too."""
+    roll, pitch = float(rpy[0]), float(rpy[1])
+    if not (np.isfinite(roll) and np.isfinite(pitch)):
+        return Check(SafetyEvent.NON_FINITE, f"orientation is not finite (roll {roll}, pitch {pitch})")
+    if abs(roll) >= limit or abs(pitch) >= limit:
+        return Check(SafetyEvent.TILT, f"tilted: roll {roll:+.2f} rad, pitch {pitch:+.2f} rad (limit {limit} rad)")
+    return OK
+
+
+def check_finite(name: str, values: np.ndarray) -> Check:
+    values = np.asarray(values)
+    if not np.all(np.isfinite(values)):
+        bad = np.flatnonzero(~np.isfinite(values)).tolist()
+        return Check(SafetyEvent.NON_FINITE, f"{name} has non-finite values at indices {bad}")
+    return OK
+
+
+def check_action(action: np.ndarray, limit: float = ACTION_LIMIT) -> Check:
+    """A policy action (12,) must be finite and within +-limit."""
+    action = np.asarray(action, dtype=np.float64).reshape(-1)
+    if action.shape != (robot.NUM_JOINTS,):
+        return Check(SafetyEvent.NON_FINITE, f"action has shape {action.shape}, expected (12,)")
+    c = check_finite("action", action)
+    if not c.ok:
+        return c
+    worst = int(np.argmax(np.abs(action)))
+    if abs(action[worst]) > limit:
+        return Check(SafetyEvent.JOINT_POSITION_LIMIT,
+                     f"action out of range: a[{worst}] ({robot.JOINT_NAMES[worst]}) = {action[worst]:.3g}, "
+                     f"limit +-{limit:g}")
+    return OK
+
+
+def clamp_q_des(q_des: np.ndarray, previous: np.ndarray | None,
+                max_step: float = MAX_TARGET_STEP_RAD) -> tuple[np.ndarray, bool]:
+    """Clamp targets into the joint limits and to +-max_step from ``previous``.
+
+    Returns (clamped q_des, whether anything was changed).  ``q_des`` must be finite
+    (checked before).
+    """
+    q = np.asarray(q_des, dtype=np.float64)
+    out = np.clip(q, JOINT_LOWER, JOINT_UPPER)
+    if previous is not None:
+        prev = np.asarray(previous, dtype=np.float64)
+        out = np.clip(out, prev - max_step, prev + max_step)
+    return out, bool(np.any(out != q))
+
+
+def check_embodiment(e: Embodiment, policy_range: tuple[np.ndarray, np.ndarray] | None,
+                     allow_extrapolation: bool = False, tol: float = 1e-6) -> str | None:
+    """None when ``e`` lies inside the policy's training range, else the reason (refuse to start).
+
+    A policy without a range (``embodiment_range()`` is None: it ignores e) always passes, and
+    ``allow_extrapolation`` lets an out-of-range shape through (the caller warns).
+    """
+    if policy_range is None or allow_extrapolation:
+        return None
+    lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in policy_range)
+    x = e.as_array().astype(np.float64)
+    names = ("torso", "front_tibia", "hind_tibia")
+    bad = [f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]" for n, v, a, b in zip(names, x, lo, hi, strict=True)
+           if not a - tol <= v <= b + tol]
+    if bad:
+        return ("embodiment outside the policy's training range: " + "; ".join(bad)
+                + " (pass --allow-extrapolation to run anyway)")
+    return None
+
+
+# --- commands --------------------------------------------------------------------------------------
+def damping_gains() -> tuple[np.ndarray, np.ndarray]:
+    """(kp, kd) of the damping command: kp = 0, kd = DAMPING_KD on every joint."""
+    return np.zeros(robot.NUM_JOINTS), np.full(robot.NUM_JOINTS, DAMPING_KD)
+
+
+def policy_gains() -> tuple[np.ndarray, np.ndarray]:
+    return np.full(robot.NUM_JOINTS, POLICY_KP), np.full(robot.NUM_JOINTS, POLICY_KD)

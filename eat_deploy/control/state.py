@@ -1,0 +1,179 @@
+"""What the controller knows about the robot: the latest messages, when they came, what was bad.
+
+:class:`StateStore` subscribes to the robot's state channels (and the gamepad and the twin's
+status) on one LCM instance and keeps, per channel, the newest decoded message with its
+receive time on the controller's monotonic clock.  Anything that does not decode (random
+bytes, a wrong fingerprint such as a walk-these-ways type on ``leg_control_data``, a
+truncated packet) or that decodes to non-finite numbers is **counted and ignored**: one bad
+packet must never stop the controller, and a stream of them shows up as stale state.
+
+``state_sequence`` counts accepted ``leg_control_data`` messages (the robot sends no
+sequence number of its own); telemetry reports the one each command was computed from.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import lcm
+import numpy as np
+
+from lcm_types import eat_twin_status_t, gamepad_lcmt
+from lcm_types.fast import decode_leg_control_data, decode_state_estimator
+
+#: channels (docs/protocol.md); the gamepad is the Cheetah-Software ``interface`` channel
+LEG_DATA = "leg_control_data"
+STATE_ESTIMATOR = "state_estimator"
+GAMEPAD = "interface"
+TWIN_STATUS = "eat_twin_status"
+COMMAND = "spi_debug_cmd"
+TELEMETRY = "eat_telemetry"
+SUBSCRIBED = (LEG_DATA, STATE_ESTIMATOR, GAMEPAD, TWIN_STATUS)
+
+
+@dataclass
+class LegData:
+    q: np.ndarray
+    qd: np.ndarray
+    tau_est: np.ndarray
+    received_at: float
+    sequence: int
+
+
+@dataclass
+class Estimate:
+    p: np.ndarray
+    v_body: np.ndarray
+    rpy: np.ndarray
+    omega_body: np.ndarray
+    quat: np.ndarray
+    received_at: float
+
+
+@dataclass
+class Gamepad:
+    go: bool  # A or Start held
+    stop: bool  # B or Back held
+    received_at: float
+
+
+@dataclass
+class TwinStatus:
+    physics_step: int
+    sim_time: float
+    fell: bool
+    embodiment: tuple[float, float, float]
+    received_at: float
+
+
+def _decode_gamepad(data: bytes) -> dict:
+    m = gamepad_lcmt.decode(data)
+    return {"go": bool(m.a or m.start), "stop": bool(m.b or m.back)}
+
+
+class StateStore:
+    """Latest robot state from LCM, with receive times; malformed packets counted, never fatal."""
+
+    def __init__(self, lc: lcm.LCM, clock: Callable[[], float] = time.monotonic,
+                 on_message: Callable[[str, bytes], None] | None = None) -> None:
+        self.lc = lc
+        self.clock = clock
+        self.leg: LegData | None = None
+        self.estimate: Estimate | None = None
+        self.gamepad: Gamepad | None = None
+        self.status: TwinStatus | None = None
+        self.received: Counter[str] = Counter()
+        self.malformed: Counter[str] = Counter()
+        self.leg_sequence = 0
+        #: called for every accepted eat_twin_status (lock-step turn signal)
+        self.on_status: Callable[[TwinStatus], None] | None = None
+        self._on_message = on_message
+        self._subs = [
+            lc.subscribe(LEG_DATA, self._on_leg),
+            lc.subscribe(STATE_ESTIMATOR, self._on_estimate),
+            lc.subscribe(GAMEPAD, self._on_gamepad),
+            lc.subscribe(TWIN_STATUS, self._on_status),
+        ]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            self.lc.unsubscribe(sub)
+        self._subs = []
+
+    @property
+    def malformed_total(self) -> int:
+        return sum(self.malformed.values())
+
+    # --- handlers (never raise) ---------------------------------------------------------------
+    def _bad(self, channel: str) -> None:
+        self.malformed[channel] += 1
+
+    def _on_leg(self, channel: str, data: bytes) -> None:
+        now = self.clock()
+        if self._on_message is not None:
+            self._on_message(channel, data)
+        try:
+            m = decode_leg_control_data(data)
+        except Exception:  # noqa: BLE001 - any decode failure is a malformed packet
+            return self._bad(channel)
+        if not (np.all(np.isfinite(m["q"])) and np.all(np.isfinite(m["qd"]))):
+            return self._bad(channel)
+        self.received[channel] += 1
+        self.leg_sequence += 1
+        self.leg = LegData(m["q"].astype(np.float64), m["qd"].astype(np.float64),
+                           m["tau_est"].astype(np.float64), now, self.leg_sequence)
+
+    def _on_estimate(self, channel: str, data: bytes) -> None:
+        now = self.clock()
+        if self._on_message is not None:
+            self._on_message(channel, data)
+        try:
+            m = decode_state_estimator(data)
+        except Exception:  # noqa: BLE001
+            return self._bad(channel)
+        if not all(np.all(np.isfinite(m[k])) for k in ("vBody", "rpy", "omegaBody", "quat")):
+            return self._bad(channel)
+        quat = m["quat"].astype(np.float64)
+        norm = float(np.linalg.norm(quat))
+        if not 0.5 < norm < 1.5:  # not an orientation at all
+            return self._bad(channel)
+        self.received[channel] += 1
+        self.estimate = Estimate(m["p"].astype(np.float64), m["vBody"].astype(np.float64),
+                                 m["rpy"].astype(np.float64), m["omegaBody"].astype(np.float64),
+                                 quat / norm, now)
+
+    def _on_gamepad(self, channel: str, data: bytes) -> None:
+        now = self.clock()
+        if self._on_message is not None:
+            self._on_message(channel, data)
+        try:
+            m = _decode_gamepad(data)
+        except Exception:  # noqa: BLE001
+            return self._bad(channel)
+        self.received[channel] += 1
+        self.gamepad = Gamepad(m["go"], m["stop"], now)
+
+    def _on_status(self, channel: str, data: bytes) -> None:
+        now = self.clock()
+        if self._on_message is not None:
+            self._on_message(channel, data)
+        try:
+            m = eat_twin_status_t.decode(data)
+            status = TwinStatus(int(m.physics_step), float(m.sim_time), bool(m.fell),
+                                tuple(float(v) for v in m.embodiment), now)
+        except Exception:  # noqa: BLE001
+            return self._bad(channel)
+        self.received[channel] += 1
+        self.status = status
+        if self.on_status is not None:
+            self.on_status(status)
+
+    # --- queries --------------------------------------------------------------------------------
+    def state_received_at(self) -> float | None:
+        """Receive time of the *older* of the two state streams (both are needed), or None."""
+        if self.leg is None or self.estimate is None:
+            return None
+        return min(self.leg.received_at, self.estimate.received_at)

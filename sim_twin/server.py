@@ -1,0 +1,314 @@
+"""The twin's LCM face: publishes what the Mini Cheetah publishes, accepts what it accepts.
+
+Channels (docs/protocol.md): ``leg_control_data``, ``state_estimator`` and
+``leg_control_command`` (the command actually applied) every 2 ms, ``microstrain`` every
+1 ms, ``main_cheetah_visualization`` at ~60 Hz and ``eat_twin_status`` at 10 Hz.  It listens
+on ``spi_debug_cmd`` exactly as the stock ``MiniCheetahSpi_Controller`` does: each 500 Hz
+controller tick it copies only ``q_des``, ``kp_joint`` and ``kd_joint`` (``qd_des`` and
+``tau_ff`` are ignored, i.e. zero), legs stay disabled until a first command arrives, and
+the last command is held forever.  ``eat_twin_control`` resets, pauses, steps, reshapes,
+pushes and re-terrains the twin.
+
+In-process use (tests, ``eat-deploy demo``)::
+
+    server = TwinServer(Twin(...), lcm.LCM("memq://"))
+    server.advance(0.02)      # simulate 20 ms: publish when due, take commands each tick
+
+:meth:`TwinServer.run` is the standalone loop with three pacings: ``realtime`` (sleeps to
+the wall clock and reports the real-time factor), ``free`` (as fast as possible) and
+``lockstep`` (simulate one period, publish ``eat_twin_status`` as the controller's turn
+signal, then wait for its command: deterministic).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import lcm
+import numpy as np
+
+from lcm_types import (
+    cheetah_visualization_lcmt,
+    eat_twin_control_t,
+    eat_twin_status_t,
+    leg_control_command_lcmt,
+)
+from lcm_types.fast import (
+    decode_leg_control_command,
+    encode_leg_control_command,
+    encode_leg_control_data,
+    encode_microstrain,
+    encode_state_estimator,
+)
+from sim_twin.embodiment import Embodiment
+from sim_twin.terrain import Terrain
+from sim_twin.twin import JointCommand, Twin
+
+CONTROL_TICK = 0.002  # the robot's leg-controller / SPI period (500 Hz)
+IMU_TICK = 0.001  # MicroStrain logger period (1 kHz)
+VIS_TICK = 1 / 60
+STATUS_TICK = 0.1
+LOCKSTEP_PERIOD = 0.02  # one policy step
+_ZERO12 = np.zeros(12)
+
+CHANNELS = {
+    "leg_control_data": "leg_control_data",
+    "state_estimator": "state_estimator",
+    "leg_control_command": "leg_control_command",
+    "microstrain": "microstrain",
+    "visualization": "main_cheetah_visualization",
+    "status": "eat_twin_status",
+    "command": "spi_debug_cmd",
+    "control": "eat_twin_control",
+}
+
+
+class TwinControl:
+    """Codes of ``eat_twin_control_t.command`` (see its .lcm file)."""
+
+    NONE, RESET, PAUSE, RESUME, STEP, SET_EMBODIMENT, PUSH, SET_TERRAIN, SHUTDOWN = range(9)
+
+
+@dataclass
+class ServerStats:
+    commands: int = 0
+    bad_commands: int = 0
+    published: int = 0
+
+
+def _every(period: float, dt: float) -> int:
+    """Physics steps per publishing period (at least 1)."""
+    return max(1, round(period / dt))
+
+
+class TwinServer:
+    """Runs a :class:`Twin` behind the Mini Cheetah's LCM channels."""
+
+    def __init__(self, twin: Twin, lc: lcm.LCM, record: Path | None = None) -> None:
+        self.twin = twin
+        self.lc = lc
+        self.stats = ServerStats()
+        self.paused = False
+        self.shutdown = False
+        self.rtf = 0.0
+        self._pending_steps = 0
+        self._log = lcm.EventLog(str(record), "w", overwrite=True) if record else None
+        self._good_packets = 0
+        self._set_rates()
+        self._subs = [
+            lc.subscribe(CHANNELS["command"], self._on_command),
+            lc.subscribe(CHANNELS["control"], self._on_control),
+        ]
+        self._turn_callbacks: list[Callable[[], None]] = []
+
+    def _set_rates(self) -> None:
+        dt = self.twin.dt
+        self._data_every = _every(CONTROL_TICK, dt)
+        self._imu_every = _every(IMU_TICK, dt)
+        self._vis_every = _every(VIS_TICK, dt)
+        self._status_every = _every(STATUS_TICK, dt)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            self.lc.unsubscribe(sub)
+        self._subs = []
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    # --- publishing -----------------------------------------------------------------
+    def _publish(self, channel: str, data: bytes) -> None:
+        self.lc.publish(channel, data)
+        self.stats.published += 1
+        if self._log is not None:
+            self._log.write_event(time.time_ns() // 1000, channel, data)
+
+    def publish_state(self) -> None:
+        """One controller tick's messages: joint data, state estimate, applied command."""
+        s = self.twin.state()
+        c = self.twin.command
+        self._publish(CHANNELS["leg_control_data"], encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
+        self._publish(
+            CHANNELS["state_estimator"],
+            encode_state_estimator(s.position, s.v_world, s.v_body, s.rpy, s.omega_body, s.omega_world, s.quat),
+        )
+        self._publish(
+            CHANNELS["leg_control_command"],
+            encode_leg_control_command(
+                c.tau_ff, _ZERO12, c.q_des, c.qd_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, c.kp, c.kd
+            ),
+        )
+
+    def publish_imu(self) -> None:
+        quat, rpy, omega, acc = self.twin.imu()
+        self._good_packets += 1
+        self._publish(CHANNELS["microstrain"], encode_microstrain(quat, rpy, omega, acc, self._good_packets, 0))
+
+    def publish_visualization(self) -> None:
+        msg = cheetah_visualization_lcmt()
+        d = self.twin.data
+        msg.q = d.qpos[7:].tolist()
+        msg.x = d.qpos[:3].tolist()
+        msg.quat = d.qpos[3:7].tolist()
+        msg.rgba = [0.75, 0.15, 0.12, 1.0]
+        self._publish(CHANNELS["visualization"], msg.encode())
+
+    def publish_status(self) -> None:
+        msg = eat_twin_status_t()
+        t = self.twin
+        msg.timestamp_us = time.time_ns() // 1000
+        msg.physics_step = t.physics_steps
+        msg.sim_time = t.time
+        msg.rtf = float(self.rtf)
+        msg.paused = int(self.paused)
+        msg.embodiment = t.embodiment.to_list()
+        msg.base_position = t.base_position.tolist()
+        msg.base_quat = t.data.qpos[3:7].tolist()
+        msg.fell = int(t.fallen())
+        self._publish(CHANNELS["status"], msg.encode())
+
+    # --- receiving ------------------------------------------------------------------
+    def _record_in(self, channel: str, data: bytes) -> None:
+        if self._log is not None:
+            self._log.write_event(time.time_ns() // 1000, channel, data)
+
+    def _on_command(self, channel: str, data: bytes) -> None:
+        self._record_in(channel, data)
+        try:
+            cmd = decode_leg_control_command(data)
+        except ValueError:
+            self.stats.bad_commands += 1
+            return
+        values = (cmd["q_des"], cmd["kp_joint"], cmd["kd_joint"])
+        if not all(np.all(np.isfinite(v)) for v in values):
+            self.stats.bad_commands += 1  # the spine would receive garbage; we refuse it
+            return
+        self.stats.commands += 1
+        self.twin.set_command(JointCommand.spi_debug(*values))
+
+    def _on_control(self, channel: str, data: bytes) -> None:
+        self._record_in(channel, data)
+        try:
+            msg = eat_twin_control_t.decode(data)
+        except ValueError:
+            self.stats.bad_commands += 1
+            return
+        self.apply_control(msg)
+
+    def apply_control(self, msg: eat_twin_control_t) -> None:
+        """Act on one twin-control message (also used in-process)."""
+        t, code = self.twin, msg.command
+        if code == TwinControl.RESET:
+            t.reset()
+        elif code == TwinControl.PAUSE:
+            self.paused = True
+        elif code == TwinControl.RESUME:
+            self.paused = False
+        elif code == TwinControl.STEP:
+            self._pending_steps += max(0, int(msg.n_steps))
+        elif code == TwinControl.SET_EMBODIMENT:
+            t.set_embodiment(Embodiment.from_sequence(list(msg.embodiment)))
+        elif code == TwinControl.PUSH:
+            t.push(np.array(msg.push_velocity, dtype=np.float64))
+        elif code == TwinControl.SET_TERRAIN:
+            kind = "step" if msg.terrain == 1 else "flat"
+            t.set_terrain(Terrain(kind, float(msg.step_height), float(msg.step_distance) or 0.5,
+                                  float(msg.friction) or 1.0))
+        elif code == TwinControl.SHUTDOWN:
+            self.shutdown = True
+
+    # --- stepping -------------------------------------------------------------------
+    def _tick(self, steps: int) -> None:
+        """Publish what is due at the current physics step, then simulate ``steps`` steps."""
+        twin = self.twin
+        k = twin.physics_steps
+        if k % self._data_every == 0:
+            self.lc.handle_timeout(0)  # the stock controller copies the latest command each tick
+            self.publish_state()
+        if k % self._imu_every == 0:
+            self.publish_imu()
+        if k % self._vis_every < steps:
+            self.publish_visualization()
+        if k % self._status_every < steps:
+            self.publish_status()
+        twin.step(steps)
+
+    def advance(self, seconds: float) -> None:
+        """Simulate ``seconds`` (rounded to physics steps), publishing and receiving as due.
+
+        Python runs once per IMU sample (1 kHz); between samples MuJoCo steps natively.
+        """
+        n = max(1, round(seconds / self.twin.dt))
+        every = self._imu_every
+        while n > 0:
+            steps = min(n, every - self.twin.physics_steps % every)
+            self._tick(steps)
+            n -= steps
+
+    def poll(self) -> None:
+        """Take every message waiting, without blocking (paused or in-process use)."""
+        while self.lc.handle_timeout(0) > 0:
+            pass
+        if self._pending_steps > 0:
+            steps, self._pending_steps = self._pending_steps, 0
+            self.advance(steps * self.twin.dt)
+
+    # --- standalone loop ------------------------------------------------------------
+    def run(
+        self,
+        seconds: float | None = None,
+        pacing: str = "realtime",
+        on_tick: Callable[[TwinServer, float], None] | None = None,
+        lockstep_timeout: float = 5.0,
+    ) -> None:
+        """Serve until ``seconds`` of simulated time, a shutdown message or Ctrl-C.
+
+        ``on_tick(server, wall_elapsed)`` is called about 10 times a second (dashboards).
+        """
+        if pacing not in ("realtime", "free", "lockstep"):
+            raise ValueError(f"pacing must be realtime, free or lockstep, got {pacing!r}")
+        chunk = LOCKSTEP_PERIOD
+        t0_wall, t0_sim = time.perf_counter(), self.twin.time
+        last_report = t0_wall
+        while not self.shutdown and (seconds is None or self.twin.time - t0_sim < seconds - 1e-9):
+            if self.paused:
+                self.lc.handle_timeout(20)
+                self.poll()
+                if self.shutdown:
+                    break
+                self.publish_status()
+                continue
+            before = self.stats.commands
+            self.advance(chunk)
+            if pacing == "lockstep":
+                self.publish_status()  # the controller's turn
+                self._wait_for_command(before, lockstep_timeout)
+            elapsed = time.perf_counter() - t0_wall
+            sim = self.twin.time - t0_sim
+            if pacing == "realtime" and sim > elapsed:
+                time.sleep(sim - elapsed)
+                elapsed = time.perf_counter() - t0_wall
+            self.rtf = sim / max(elapsed, 1e-9)
+            if on_tick is not None and elapsed - (last_report - t0_wall) >= 0.1:
+                last_report = time.perf_counter()
+                on_tick(self, elapsed)
+
+    def _wait_for_command(self, before: int, timeout: float) -> None:
+        """Lock-step: block until a new command (or a control message) arrives."""
+        deadline = time.monotonic() + timeout
+        while self.stats.commands == before and not self.shutdown:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return  # no controller: keep simulating (the robot would hold its last command)
+            self.lc.handle_timeout(max(1, int(remaining * 1000)))
+
+
+def lcm_instance(url: str | None) -> lcm.LCM:
+    """An LCM instance for ``url`` (None: $LCM_DEFAULT_URL, else LCM's host-only default)."""
+    try:
+        return lcm.LCM(url) if url else lcm.LCM()
+    except RuntimeError as exc:
+        raise ValueError(f"cannot open LCM URL {url!r}: {exc}") from None

@@ -213,6 +213,8 @@ class LeggedEnv:
         self.episode_sums = {k: np.zeros(n) for k in self.scales}
         self.torques = np.zeros((n, ACT_DIM))
         self.total_steps = 0
+        #: set to a list to record the torque of every substep (benchmarks, replay)
+        self.ctrl_log: list | None = None
         self.reset()
 
     # --- models -------------------------------------------------------------------------
@@ -295,6 +297,8 @@ class LeggedEnv:
             tau = joint_torque(self.qpos[:, 7:], self.qvel[:, 6:], q_des, self._zeros12, self.kp, self.kd,
                                self._zeros12)
             self.ctrl[:] = tau
+            if self.ctrl_log is not None:
+                self.ctrl_log.append(tau)
             self.batch.step(stage=mujoco.mjtStage.mjSTAGE_POS if i == last else mujoco.mjtStage.mjSTAGE_NONE)
         self.torques = tau
 
@@ -312,7 +316,8 @@ class LeggedEnv:
     # --- step ---------------------------------------------------------------------------------
     def step(self, actions: np.ndarray):
         n, cfg = self.num_envs, self.cfg
-        self.actions = np.clip(np.asarray(actions, dtype=np.float64).reshape(n, ACT_DIM), -ACTION_CLIP, ACTION_CLIP)
+        a = np.asarray(actions, dtype=np.float64).reshape(n, ACT_DIM)
+        self.actions = np.clip(a, -ACTION_CLIP, ACTION_CLIP)
         self.physics(action_to_q_des(self.actions))
         self.episode_length += 1
         self.total_steps += n
@@ -390,32 +395,4 @@ class LeggedEnv:
         return self.rng.normal(0.0, scale, (self.num_envs, ACT_DIM))
 
 
-def raw_physics_rate(e: Embodiment, num_envs: int, dt: float = 0.005, nstep: int = 2000,
-                     nthread: int = 2) -> float:
-    """Physics steps/s of plain ``mj_step`` on the same models and threads, no Python in the loop.
-
-    Runs ``mujoco.rollout`` with a constant control (the default-pose PD torque), which is the
-    speed ceiling of any Python-driven loop over the same physics.
-    """
-    from mujoco import rollout
-
-    m = build_model(e, FLAT, dt)
-    models = [copy.copy(m) for _ in range(num_envs)]
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
-    d = mujoco.MjData(m)
-    mujoco.mj_resetDataKeyframe(m, d, 0)
-    state0 = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS))
-    mujoco.mj_getState(m, d, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    init = np.tile(state0, (num_envs, 1))
-    ctrl = np.zeros((num_envs, nstep, m.nu))
-    import time
-
-    with rollout.Rollout(nthread=nthread) as r:
-        r.rollout(models, datas, init, ctrl[:, :10])
-        t = time.perf_counter()
-        r.rollout(models, datas, init, ctrl)
-        wall = time.perf_counter() - t
-    return num_envs * nstep / wall
-
-
-__all__ = ["EnvConfig", "LeggedEnv", "Randomization", "REWARD_SCALES", "base_height_target", "raw_physics_rate"]
+__all__ = ["EnvConfig", "LeggedEnv", "Randomization", "REWARD_SCALES", "base_height_target"]

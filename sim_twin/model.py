@@ -107,7 +107,9 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
     shank_body.mass = robot.STOCK_SHANK_MASS * scale
     shank_body.ipos = [0.0, 0.0, robot.STOCK_SHANK_COM_Z * scale]
     ixx, iyy, izz = robot.STOCK_SHANK_INERTIA
-    shank_body.inertia = [ixx * scale**3, iyy * scale**3, izz * scale]
+    # transverse ~ m L^2 ~ L^3, axial ~ m ~ L; the small Iyy - Ixx asymmetry (knee pulley, not
+    # tube) scales with the mass so the inertia stays physical (A + B >= C) at every length
+    shank_body.inertia = [ixx * scale**3, ixx * scale**3 + (iyy - ixx) * scale, izz * scale]
     shank_body.explicitinertial = True
     shank_body.add_joint(
         name=f"{name}_knee", axis=[0, -1, 0], armature=robot.ARMATURE[3 * leg + 2], **joint_kw

@@ -34,7 +34,6 @@ from lcm_types import (
     cheetah_visualization_lcmt,
     eat_twin_control_t,
     eat_twin_status_t,
-    leg_control_command_lcmt,
 )
 from lcm_types.fast import (
     decode_leg_control_command,
@@ -226,7 +225,7 @@ class TwinServer:
         twin = self.twin
         k = twin.physics_steps
         if k % self._data_every == 0:
-            self.lc.handle_timeout(0)  # the stock controller copies the latest command each tick
+            self._drain()  # the stock controller copies the latest command each tick
             self.publish_state()
         if k % self._imu_every == 0:
             self.publish_imu()
@@ -248,10 +247,14 @@ class TwinServer:
             self._tick(steps)
             n -= steps
 
-    def poll(self) -> None:
-        """Take every message waiting, without blocking (paused or in-process use)."""
+    def _drain(self) -> None:
+        """Dispatch every message waiting (LCM hands out one per call)."""
         while self.lc.handle_timeout(0) > 0:
             pass
+
+    def poll(self) -> None:
+        """Take every message waiting, without blocking (paused or in-process use)."""
+        self._drain()
         if self._pending_steps > 0:
             steps, self._pending_steps = self._pending_steps, 0
             self.advance(steps * self.twin.dt)

@@ -104,7 +104,11 @@ class Twin:
         noise: SensorNoise | None = None,
         seed: int = 0,
         actuator: ActuatorParams = DEFAULT_PARAMS,
+        joint_damping: float | np.ndarray | None = None,
+        joint_friction: float | np.ndarray | None = None,
     ) -> None:
+        self.joint_damping = joint_damping
+        self.joint_friction = joint_friction
         self.dt = dt
         self.latency_s = latency_s
         self.noise = noise
@@ -119,6 +123,10 @@ class Twin:
     # --- model -------------------------------------------------------------------------
     def _build(self) -> None:
         self.model = build_model(self.embodiment, self.terrain, self.dt)
+        if self.joint_damping is not None:  # identified values (calibration/), else MiniCheetah.h
+            self.model.dof_damping[6:] = self.joint_damping
+        if self.joint_friction is not None:
+            self.model.dof_frictionloss[6:] = self.joint_friction
         self.data = mujoco.MjData(self.model)
         self._shanks = self.embodiment.shanks
         self._trunk_geom = self.model.geom(TRUNK_GEOM).id
@@ -270,7 +278,8 @@ class Twin:
     def with_params(self, **kw) -> Twin:
         """A fresh twin with the same shape and terrain and some parameters replaced."""
         args = dict(embodiment=self.embodiment, terrain=self.terrain, dt=self.dt, latency_s=self.latency_s,
-                    noise=self.noise, actuator=self.actuator)
+                    noise=self.noise, actuator=self.actuator, joint_damping=self.joint_damping,
+                    joint_friction=self.joint_friction)
         args.update(kw)
         return Twin(**args)
 

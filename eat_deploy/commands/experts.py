@@ -329,7 +329,8 @@ def train_one(job: dict) -> dict:
     else:
         gate, layers = best[0], best[1]
     extra = {
-        "training": {"algorithm": "rsl-rl-lib PPO", "ppo": settings, "dt": cfg.dt, "decimation": cfg.decimation,
+        "training": {"algorithm": "rsl-rl-lib PPO", "ppo": settings, "dt": cfg.dt,
+                     "decimation": cfg.decimation,
                      "kp": cfg.kp, "kd": cfg.kd, "steps": steps, "wall_s": round(wall, 1),
                      "parent": parent, "seed": job.get("seed", 0), "env": cfg.to_dict(),
                      "randomization": Randomization().__dict__},
@@ -471,7 +472,8 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
         manifest["total_wall_s"] = round(time.time() - t0, 1)
         manifest["total_steps"] = int(sum(r["steps"] for r in finished.values()))
         write_manifest(out_dir, manifest)
-        if single_dir is not None and res["shape"] == PAPER_STOCK.to_list() and (out_dir / res["name"]).is_dir():
+        is_stock = res["shape"] == PAPER_STOCK.to_list()
+        if single_dir is not None and is_stock and (out_dir / res["name"]).is_dir():
             if single_dir.exists():
                 shutil.rmtree(single_dir)
             shutil.copytree(out_dir / res["name"], single_dir)
@@ -608,13 +610,15 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         console = Console()
 
         def progress(st: dict) -> None:
-            console.print(f"[{st['updated']}] {st['finished']}/{st['total']} finished, {st['passed']} passed, "
-                          f"running {', '.join(st['running']) or '-'} ({st['wall_s']:.0f} s) {st['note']}")
+            console.print(f"[{st['updated']}] {st['finished']}/{st['total']} finished, "
+                          f"{st['passed']} passed, running {', '.join(st['running']) or '-'} "
+                          f"({st['wall_s']:.0f} s) {st['note']}")
 
         man = train_grid(shapes, out, runs, workers, resume, ray,
                          {"child_max_steps": max_steps, "root_max_steps": root_max_steps},
                          grid_name=grid if not shape else "custom", progress=progress)
-        console.print(f"[bold]{sum(r['pass'] for r in man['experts'])}/{len(man['experts'])} experts pass the "
+        npass = sum(r["pass"] for r in man["experts"])
+        console.print(f"[bold]{npass}/{len(man['experts'])} experts pass the "
                       f"gate; {man.get('total_wall_s', 0):.0f} s wall-clock[/]")
 
     @experts_app.command("check")
@@ -654,10 +658,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
 def bench_env_numbers(num_envs: int = 256, steps: int = 200, nthread: int = 2, dt: float = 0.005,
                       decimation: int = 4) -> dict:
-    """Measure the env loop, then replay its recorded torques open-loop with ``mujoco.rollout``.
+    """Time the env loop, then replay its recorded torques open-loop with ``mujoco.rollout``.
 
     The replay is "the same physics with plain mj_step and no Python in the loop": the same
-    models, the same initial states, the same controls per substep, C threads only.
+    models, initial states and per-substep controls, stepped by C threads only.
     """
     import copy
 
@@ -667,52 +671,28 @@ def bench_env_numbers(num_envs: int = 256, steps: int = 200, nthread: int = 2, d
     from sim_twin.embodiment import PAPER_STOCK
     from sim_twin.env import EnvConfig, LeggedEnv
 
-    env = LeggedEnv(PAPER_STOCK, num_envs, cfg=EnvConfig(dt=dt, decimation=decimation, nthread=nthread), seed=0)
-    env.reset()
-    ctrls = np.zeros((num_envs, steps * decimation, 12))
-    orig = env.physics
-
-    def recording(q_des, _k=[0]):  # noqa: B006 - a counter
-        last = decimation - 1
-        for i in range(decimation):
-            tau = __import__("sim_twin.actuation", fromlist=["x"]).joint_torque(
-                env.qpos[:, 7:], env.qvel[:, 6:], q_des, env._zeros12, env.kp, env.kd, env._zeros12)
-            env.ctrl[:] = tau
-            ctrls[:, _k[0]] = tau
-            _k[0] += 1
-            env.batch.step(stage=mujoco.mjtStage.mjSTAGE_POS if i == last else mujoco.mjtStage.mjSTAGE_NONE)
-        env.torques = tau
-
-    # warm-up, then timed run with random actions (no recording in the timed loop)
-    for _ in range(10):
+    cfg = EnvConfig(dt=dt, decimation=decimation, nthread=nthread)
+    env = LeggedEnv(PAPER_STOCK, num_envs, cfg=cfg, seed=0)
+    for _ in range(10):  # warm-up
         env.step(env.random_actions(0.5))
     env.reset()
     env.push_every = 0
-    m0 = env.models
-    init_q, init_v = env.qpos.copy(), env.qvel.copy()
-    t = time.perf_counter()
     acts = [env.random_actions(0.5) for _ in range(steps)]
+    m = env.models[0]
+    kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    init = np.zeros((num_envs, mujoco.mj_stateSize(m, kind)))
+    d = mujoco.MjData(m)
+    for i in range(num_envs):
+        d.qpos[:], d.qvel[:] = env.qpos[i], env.qvel[i]
+        mujoco.mj_getState(m, d, init[i], kind)
+    env.ctrl_log = []
     t = time.perf_counter()
     for a in acts:
         env.step(a)
     wall_env = time.perf_counter() - t
-    # record the controls of an identical run for the replay
-    env2 = LeggedEnv(PAPER_STOCK, num_envs, cfg=EnvConfig(dt=dt, decimation=decimation, nthread=nthread), seed=0)
-    env2.reset()
-    env = env2
-    env.push_every = 0
-    env.physics = recording
-    for a in acts:
-        env.step(a)
-    env.physics = orig
-    m = m0[0]
-    nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    init = np.zeros((num_envs, nstate))
-    d = mujoco.MjData(m)
-    for i in range(num_envs):
-        d.qpos[:], d.qvel[:] = init_q[i], init_v[i]
-        mujoco.mj_getState(m, d, init[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    models = [copy.copy(x) for x in env2.models]
+    ctrls = np.stack(env.ctrl_log, axis=1)
+    env.ctrl_log = None
+    models = [copy.copy(x) for x in env.models]
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     with rollout.Rollout(nthread=nthread) as r:
         r.rollout(models, datas, init, ctrls[:, :8])

@@ -24,7 +24,9 @@ def _parse_embodiment(text: str):
 
 
 def twin(
-    embodiment: Annotated[str, typer.Option(help="T,F,H in metres (torso, front tibia, hind tibia).")] = "0.30,0.195,0.195",
+    embodiment: Annotated[
+        str, typer.Option(help="T,F,H in metres (torso, front tibia, hind tibia).")
+    ] = "0.30,0.195,0.195",
     terrain: Annotated[str, typer.Option(help="flat or step (a step down ahead of the robot).")] = "flat",
     step_height: Annotated[float, typer.Option(help="Step height [m] for --terrain step.")] = 0.10,
     step_distance: Annotated[float, typer.Option(help="Distance from the start to the step edge [m].")] = 0.5,
@@ -32,7 +34,9 @@ def twin(
     lcm_url: Annotated[str | None, typer.Option(help="LCM URL; default $LCM_DEFAULT_URL, else LCM's host-only "
                                                 "default (udpm, ttl=0).")] = None,
     seconds: Annotated[float | None, typer.Option(help="Stop after this much simulated time.")] = None,
-    realtime: Annotated[bool, typer.Option("--realtime/--free-run", help="Pace to the wall clock, or run free.")] = True,
+    realtime: Annotated[
+        bool, typer.Option("--realtime/--free-run", help="Pace to the wall clock, or run free.")
+    ] = True,
     lockstep: Annotated[bool, typer.Option(help="Deterministic: simulate 20 ms, publish eat_twin_status, wait for "
                                            "the controller's command.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the sensor noise.")] = 0,

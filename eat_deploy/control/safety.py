@@ -15,8 +15,9 @@ state staleness        50 ms           25 state periods at 500 Hz, 2.5 policy pe
                                        sender that stops is caught after 50 ms and the
                                        damping command goes out at once (not at the next
                                        policy tick)
-lock-step staleness    1.0 s           ``--lockstep``: the twin waits for us and may run
-                                       slower than real time on a loaded machine
+lock-step turn signal  1.0 s wall      ``--lockstep``: no ``eat_twin_status`` turn for 1 s
+                                       -> stale (the twin is gone); state age itself is
+                                       then counted in steps (50 ms = 3 turns without state)
 tilt                   0.5 rad         \\|roll\\| or \\|pitch\\| >= 0.5 rad, the MIT
                                        ``SafetyChecker`` value (reference sheet 8.2); gates
                                        the start (refuse) and trips the run (damping)
@@ -99,14 +100,17 @@ OK = Check()
 
 
 # --- checks ----------------------------------------------------------------------------------------
-def check_staleness(now: float, received_at: float | None, timeout: float = STALE_TIMEOUT_S,
-                    what: str = "state") -> Check:
+def check_staleness(
+    now: float, received_at: float | None, timeout: float = STALE_TIMEOUT_S, what: str = "state"
+) -> Check:
     """Stale if nothing was ever received, or the last message is older than ``timeout`` [s]."""
     if received_at is None:
         return Check(SafetyEvent.STALE_STATE, f"no {what} received")
     age = now - received_at
     if age > timeout:
-        return Check(SafetyEvent.STALE_STATE, f"{what} is {age * 1e3:.0f} ms old (limit {timeout * 1e3:.0f} ms)")
+        return Check(
+            SafetyEvent.STALE_STATE, f"{what} is {age * 1e3:.0f} ms old (limit {timeout * 1e3:.0f} ms)"
+        )
     return OK
 
 
@@ -116,7 +120,9 @@ def check_tilt(rpy: np.ndarray, limit: float = TILT_LIMIT_RAD) -> Check:
     if not (np.isfinite(roll) and np.isfinite(pitch)):
         return Check(SafetyEvent.NON_FINITE, f"orientation is not finite (roll {roll}, pitch {pitch})")
     if abs(roll) >= limit or abs(pitch) >= limit:
-        return Check(SafetyEvent.TILT, f"tilted: roll {roll:+.2f} rad, pitch {pitch:+.2f} rad (limit {limit} rad)")
+        return Check(
+            SafetyEvent.TILT, f"tilted: roll {roll:+.2f} rad, pitch {pitch:+.2f} rad (limit {limit} rad)"
+        )
     return OK
 
 
@@ -138,14 +144,17 @@ def check_action(action: np.ndarray, limit: float = ACTION_LIMIT) -> Check:
         return c
     worst = int(np.argmax(np.abs(action)))
     if abs(action[worst]) > limit:
-        return Check(SafetyEvent.JOINT_POSITION_LIMIT,
-                     f"action out of range: a[{worst}] ({robot.JOINT_NAMES[worst]}) = {action[worst]:.3g}, "
-                     f"limit +-{limit:g}")
+        return Check(
+            SafetyEvent.JOINT_POSITION_LIMIT,
+            f"action out of range: a[{worst}] ({robot.JOINT_NAMES[worst]}) = {action[worst]:.3g}, "
+            f"limit +-{limit:g}",
+        )
     return OK
 
 
-def clamp_q_des(q_des: np.ndarray, previous: np.ndarray | None,
-                max_step: float = MAX_TARGET_STEP_RAD) -> tuple[np.ndarray, bool]:
+def clamp_q_des(
+    q_des: np.ndarray, previous: np.ndarray | None, max_step: float = MAX_TARGET_STEP_RAD
+) -> tuple[np.ndarray, bool]:
     """Clamp targets into the joint limits and to +-max_step from ``previous``.
 
     Returns (clamped q_des, whether anything was changed).  ``q_des`` must be finite
@@ -159,8 +168,12 @@ def clamp_q_des(q_des: np.ndarray, previous: np.ndarray | None,
     return out, bool(np.any(out != q))
 
 
-def check_embodiment(e: Embodiment, policy_range: tuple[np.ndarray, np.ndarray] | None,
-                     allow_extrapolation: bool = False, tol: float = 1e-6) -> str | None:
+def check_embodiment(
+    e: Embodiment,
+    policy_range: tuple[np.ndarray, np.ndarray] | None,
+    allow_extrapolation: bool = False,
+    tol: float = 1e-6,
+) -> str | None:
     """None when ``e`` lies inside the policy's training range, else the reason (refuse to start).
 
     A policy without a range (``embodiment_range()`` is None: it ignores e) always passes, and
@@ -171,11 +184,17 @@ def check_embodiment(e: Embodiment, policy_range: tuple[np.ndarray, np.ndarray] 
     lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in policy_range)
     x = e.as_array().astype(np.float64)
     names = ("torso", "front_tibia", "hind_tibia")
-    bad = [f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]" for n, v, a, b in zip(names, x, lo, hi, strict=True)
-           if not a - tol <= v <= b + tol]
+    bad = [
+        f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]"
+        for n, v, a, b in zip(names, x, lo, hi, strict=True)
+        if not a - tol <= v <= b + tol
+    ]
     if bad:
-        return ("embodiment outside the policy's training range: " + "; ".join(bad)
-                + " (pass --allow-extrapolation to run anyway)")
+        return (
+            "embodiment outside the policy's training range: "
+            + "; ".join(bad)
+            + " (pass --allow-extrapolation to run anyway)"
+        )
     return None
 
 

@@ -39,8 +39,9 @@ class LegData:
     q: np.ndarray
     qd: np.ndarray
     tau_est: np.ndarray
-    received_at: float
+    received_at: float  # controller clock
     sequence: int
+    received_wall: float  # time.perf_counter(), for latency figures in every mode
 
 
 @dataclass
@@ -77,8 +78,12 @@ def _decode_gamepad(data: bytes) -> dict:
 class StateStore:
     """Latest robot state from LCM, with receive times; malformed packets counted, never fatal."""
 
-    def __init__(self, lc: lcm.LCM, clock: Callable[[], float] = time.monotonic,
-                 on_message: Callable[[str, bytes], None] | None = None) -> None:
+    def __init__(
+        self,
+        lc: lcm.LCM,
+        clock: Callable[[], float] = time.monotonic,
+        on_message: Callable[[str, bytes], None] | None = None,
+    ) -> None:
         self.lc = lc
         self.clock = clock
         self.leg: LegData | None = None
@@ -112,19 +117,25 @@ class StateStore:
         self.malformed[channel] += 1
 
     def _on_leg(self, channel: str, data: bytes) -> None:
-        now = self.clock()
+        now, wall = self.clock(), time.perf_counter()
         if self._on_message is not None:
             self._on_message(channel, data)
         try:
             m = decode_leg_control_data(data)
-        except Exception:  # noqa: BLE001 - any decode failure is a malformed packet
+        except Exception:  # any decode failure is a malformed packet
             return self._bad(channel)
         if not (np.all(np.isfinite(m["q"])) and np.all(np.isfinite(m["qd"]))):
             return self._bad(channel)
         self.received[channel] += 1
         self.leg_sequence += 1
-        self.leg = LegData(m["q"].astype(np.float64), m["qd"].astype(np.float64),
-                           m["tau_est"].astype(np.float64), now, self.leg_sequence)
+        self.leg = LegData(
+            m["q"].astype(np.float64),
+            m["qd"].astype(np.float64),
+            m["tau_est"].astype(np.float64),
+            now,
+            self.leg_sequence,
+            wall,
+        )
 
     def _on_estimate(self, channel: str, data: bytes) -> None:
         now = self.clock()
@@ -132,7 +143,7 @@ class StateStore:
             self._on_message(channel, data)
         try:
             m = decode_state_estimator(data)
-        except Exception:  # noqa: BLE001
+        except Exception:
             return self._bad(channel)
         if not all(np.all(np.isfinite(m[k])) for k in ("vBody", "rpy", "omegaBody", "quat")):
             return self._bad(channel)
@@ -141,9 +152,14 @@ class StateStore:
         if not 0.5 < norm < 1.5:  # not an orientation at all
             return self._bad(channel)
         self.received[channel] += 1
-        self.estimate = Estimate(m["p"].astype(np.float64), m["vBody"].astype(np.float64),
-                                 m["rpy"].astype(np.float64), m["omegaBody"].astype(np.float64),
-                                 quat / norm, now)
+        self.estimate = Estimate(
+            m["p"].astype(np.float64),
+            m["vBody"].astype(np.float64),
+            m["rpy"].astype(np.float64),
+            m["omegaBody"].astype(np.float64),
+            quat / norm,
+            now,
+        )
 
     def _on_gamepad(self, channel: str, data: bytes) -> None:
         now = self.clock()
@@ -151,7 +167,7 @@ class StateStore:
             self._on_message(channel, data)
         try:
             m = _decode_gamepad(data)
-        except Exception:  # noqa: BLE001
+        except Exception:
             return self._bad(channel)
         self.received[channel] += 1
         self.gamepad = Gamepad(m["go"], m["stop"], now)
@@ -162,9 +178,14 @@ class StateStore:
             self._on_message(channel, data)
         try:
             m = eat_twin_status_t.decode(data)
-            status = TwinStatus(int(m.physics_step), float(m.sim_time), bool(m.fell),
-                                tuple(float(v) for v in m.embodiment), now)
-        except Exception:  # noqa: BLE001
+            status = TwinStatus(
+                int(m.physics_step),
+                float(m.sim_time),
+                bool(m.fell),
+                tuple(float(v) for v in m.embodiment),
+                now,
+            )
+        except Exception:
             return self._bad(channel)
         self.received[channel] += 1
         self.status = status

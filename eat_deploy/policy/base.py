@@ -69,7 +69,9 @@ def _import_loaders() -> None:
 
 
 def bundled_names() -> list[str]:
-    return sorted(p.name for p in BUNDLED_DIR.iterdir() if (p / "config.json").is_file()) if BUNDLED_DIR.is_dir() else []
+    if not BUNDLED_DIR.is_dir():
+        return []
+    return sorted(p.name for p in BUNDLED_DIR.iterdir() if (p / "config.json").is_file())
 
 
 def resolve(name_or_path: str | Path) -> Path:

@@ -27,7 +27,8 @@ def _elu(x: np.ndarray) -> np.ndarray:
 class ExpertPolicy:
     """Deterministic MLP expert; ignores the embodiment (it was trained on one shape)."""
 
-    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], config: dict, name: str = "expert") -> None:
+    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], config: dict,
+                 name: str = "expert") -> None:
         self.weights = weights
         self.config = config
         self.name = name
@@ -39,7 +40,8 @@ class ExpertPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
         if x.shape[-1] != self.obs_dim:
-            raise PolicyError(f"{self.name}: observation has {x.shape[-1]} dims, the expert expects {self.obs_dim}")
+            raise PolicyError(f"{self.name}: observation has {x.shape[-1]} dims, "
+                              f"the expert expects {self.obs_dim}")
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(self.weights):
             x = x @ w.T + b

@@ -1,0 +1,26 @@
+"""Shared test set-up: udpm tests run only inside the private network namespace."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+IN_NETNS = os.environ.get("EAT_NETNS") == "1"
+#: the LCM URL every multi-process test uses; it only ever exists inside scripts/netns-run
+NETNS_URL = "udpm://239.255.76.67:7667?ttl=0"
+
+
+def pytest_collection_modifyitems(config, items):
+    skip = pytest.mark.skip(reason="udpm test: run inside scripts/netns-run (private network namespace)")
+    for item in items:
+        if "netns" in item.keywords and not IN_NETNS:
+            item.add_marker(skip)
+
+
+@pytest.fixture
+def netns_url(monkeypatch) -> str:
+    """LCM URL for multi-process tests; set as $LCM_DEFAULT_URL for child processes too."""
+    assert IN_NETNS, "udpm outside the private namespace"
+    monkeypatch.setenv("LCM_DEFAULT_URL", NETNS_URL)
+    return NETNS_URL

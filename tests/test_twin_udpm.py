@@ -1,0 +1,125 @@
+"""The twin as a separate process over udpm, inside the private network namespace."""
+
+from __future__ import annotations
+
+import struct
+import subprocess
+import sys
+import time
+
+import lcm
+import numpy as np
+import pytest
+
+from lcm_types import leg_control_command_lcmt, leg_control_data_lcmt, state_estimator_lcmt
+from sim_twin import kinematics, robot
+from sim_twin.embodiment import STOCK
+
+pytestmark = pytest.mark.netns
+
+# Cheetah-Software's definitions as published (protocol sheet sections 2-3), not our classes:
+FINGERPRINTS = {"leg_control_data": 0x4FA4EEB480FBD94F, "state_estimator": 0x86530874C8755CB7,
+                "microstrain": 0xE21531EA1392FAAA, "leg_control_command": 0x277F792B531376CF}
+SIZES = {"leg_control_data": 248, "state_estimator": 96, "microstrain": 76, "leg_control_command": 488}
+
+
+def start_twin(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def pd_command(kp: float, kd: float) -> bytes:
+    msg = leg_control_command_lcmt()
+    msg.q_des = robot.DEFAULT_POSE.tolist()
+    msg.kp_joint, msg.kd_joint = [kp] * 12, [kd] * 12
+    return msg.encode()
+
+
+class Listener:
+    def __init__(self, url: str) -> None:
+        self.lc = lcm.LCM(url)
+        self.data: list = []
+        self.state: list = []
+        self.lc.subscribe("leg_control_data", lambda c, d: self.data.append(leg_control_data_lcmt.decode(d)))
+        self.lc.subscribe("state_estimator", lambda c, d: self.state.append(state_estimator_lcmt.decode(d)))
+
+    def drive(self, seconds: float, command: bytes, proc: subprocess.Popen) -> None:
+        """Publish ``command`` at 50 Hz for ``seconds`` while collecting state."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and proc.poll() is None:
+            self.lc.publish("spi_debug_cmd", command)
+            t_next = time.monotonic() + 0.02
+            while (remaining := t_next - time.monotonic()) > 0:
+                self.lc.handle_timeout(max(1, int(remaining * 1000)))
+
+
+def wait_for_state(listener: Listener, proc: subprocess.Popen, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while not listener.state and time.monotonic() < end and proc.poll() is None:
+        listener.lc.handle_timeout(100)
+    assert listener.state, f"no state from the twin: {proc.stderr.read() if proc.poll() is not None else ''}"
+
+
+def test_pd_hold_keeps_the_robot_up_for_5_s(netns_url):
+    listener = Listener(netns_url)
+    proc = start_twin("--realtime", "--seconds", "8")
+    try:
+        wait_for_state(listener, proc)
+        listener.drive(5.5, pd_command(robot.POLICY_KP, robot.POLICY_KD), proc)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    heights = [s.p[2] for s in listener.state]
+    assert len(heights) > 2000  # 500 Hz for > 4 s
+    assert min(heights[len(heights) // 5:]) > 0.2
+    assert max(abs(s.rpy[0]) for s in listener.state) < 0.3
+    # published foot positions are the leg formula applied to published joint angles
+    for msg in listener.data[-50:]:
+        p = kinematics.foot_position(np.array(msg.q), STOCK.shanks).reshape(12)
+        np.testing.assert_allclose(msg.p, p, atol=1e-5)
+
+
+def test_zero_gains_let_it_collapse(netns_url):
+    listener = Listener(netns_url)
+    proc = start_twin("--realtime", "--seconds", "5")
+    try:
+        wait_for_state(listener, proc)
+        listener.drive(2.5, pd_command(0.0, 0.0), proc)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    assert listener.state[-1].p[2] < 0.12
+
+
+def decode_with_sheet(channel: str, data: bytes) -> tuple:
+    """Decode by Cheetah-Software's published layout: fingerprint, then big-endian fields."""
+    (fp,) = struct.unpack(">Q", data[:8])
+    assert fp == FINGERPRINTS[channel] and len(data) == SIZES[channel]
+    if channel == "microstrain":
+        return struct.unpack(">13f2q", data[8:])
+    return struct.unpack(f">{(len(data) - 8) // 4}f", data[8:])
+
+
+def test_acceptance_command_publishes_state_an_independent_listener_decodes(netns_url, tmp_path):
+    """The issue's acceptance command, with the real lcm-logger as the independent listener."""
+    log = tmp_path / "twin.lcmlog"
+    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(log)])
+    time.sleep(0.5)
+    try:
+        out = subprocess.run(
+            ["eat-deploy", "twin", "--embodiment", "0.30,0.195,0.195", "--free-run", "--seconds", "3",
+             "--lcm-url", "udpm://239.255.76.67:7667?ttl=0"], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        time.sleep(0.5)
+    finally:
+        logger.terminate()
+        logger.wait(10)
+    counts: dict[str, int] = {}
+    for event in lcm.EventLog(str(log), "r"):
+        if event.channel in FINGERPRINTS:
+            fields = decode_with_sheet(event.channel, event.data)
+            assert np.all(np.isfinite(fields))
+            counts[event.channel] = counts.get(event.channel, 0) + 1
+    # 3 simulated seconds at the robot's rates (the logger may miss a few at start-up)
+    assert counts["leg_control_data"] >= 1400 and counts["state_estimator"] >= 1400
+    assert counts["microstrain"] >= 2800 and counts["leg_control_command"] >= 1400

@@ -27,6 +27,10 @@ app.add_typer(bench_app, name="bench")
 #: modules with a ``register(app, bench_app)`` function, one per area
 COMMAND_MODULES = [
     "eat_deploy.commands.twin",
+    "eat_deploy.commands.experts",
+    "eat_deploy.commands.collect",
+    "eat_deploy.commands.run",
+    "eat_deploy.commands.demo",
 ]
 
 for _name in COMMAND_MODULES:

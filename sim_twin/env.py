@@ -371,7 +371,7 @@ class LeggedEnv:
         # feet air time: reward (t_air - 0.5) at first contact, only with a moving command
         contact = self.contacts
         filt = contact | self.last_contacts
-        self.last_contacts = contact
+        self.last_contacts = contact.copy()
         first = (self.feet_air_time > 0) & filt
         self.feet_air_time += cfg.policy_dt
         air = np.sum((self.feet_air_time - 0.5) * first, axis=1)

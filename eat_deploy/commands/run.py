@@ -144,25 +144,44 @@ def print_summary(console, summary: dict) -> None:
 
 # --- eat-deploy run --------------------------------------------------------------------------------
 def run(
-    policy: Annotated[str | None, typer.Option(help="Bundled policy name or checkpoint folder; 'stand' only "
-                                               "stands. Default: 'eat', else 'ppo-single' if bundled.")] = None,
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            help="Bundled policy name or checkpoint folder; 'stand' only "
+            "stands. Default: 'eat', else 'ppo-single' if bundled."
+        ),
+    ] = None,
     embodiment: Annotated[str | None, typer.Option(help="T,F,H in metres (torso, front tibia, hind tibia).")] = None,
     morphology: Annotated[Path | None, typer.Option(help="JSON morphology record with an 'embodiment' key.")] = None,
-    lcm_url: Annotated[str | None, typer.Option(help="LCM URL; default $LCM_DEFAULT_URL, else LCM's default. "
-                                                "The robot: udpm://239.255.76.67:7667?ttl=255")] = None,
-    seconds: Annotated[float | None, typer.Option(help="Stop after this long under the policy (after "
-                                                  "stand-up), then damp and exit.")] = None,
+    lcm_url: Annotated[
+        str | None,
+        typer.Option(
+            help="LCM URL; default $LCM_DEFAULT_URL, else LCM's default. The robot: udpm://239.255.76.67:7667?ttl=255"
+        ),
+    ] = None,
+    seconds: Annotated[
+        float | None, typer.Option(help="Stop after this long under the policy (after stand-up), then damp and exit.")
+    ] = None,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Start the policy without asking once standing.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON summary object at exit.")] = False,
     quiet: Annotated[bool, typer.Option(help="No live dashboard.")] = False,
-    log: Annotated[Path | None, typer.Option(help="Write every channel in and out plus telemetry to this LCM "
-                                             "log (lcm-logplayer compatible).")] = None,
-    allow_extrapolation: Annotated[bool, typer.Option(help="Run even if the embodiment is outside the "
-                                                      "policy's training range.")] = False,
-    lockstep: Annotated[bool, typer.Option(help="Step on each eat_twin_status turn signal of a --lockstep "
-                                           "twin instead of the wall clock (deterministic tests).")] = False,
-    wait_timeout: Annotated[float, typer.Option(help="Refuse to start if no fresh state arrives within this "
-                                                "many seconds.")] = 5.0,
+    log: Annotated[
+        Path | None,
+        typer.Option(help="Write every channel in and out plus telemetry to this LCM log (lcm-logplayer compatible)."),
+    ] = None,
+    allow_extrapolation: Annotated[
+        bool, typer.Option(help="Run even if the embodiment is outside the policy's training range.")
+    ] = False,
+    lockstep: Annotated[
+        bool,
+        typer.Option(
+            help="Step on each eat_twin_status turn signal of a --lockstep "
+            "twin instead of the wall clock (deterministic tests)."
+        ),
+    ] = False,
+    wait_timeout: Annotated[
+        float, typer.Option(help="Refuse to start if no fresh state arrives within this many seconds.")
+    ] = 5.0,
 ) -> None:
     """Run a policy on the Mini Cheetah (or its twin) over LCM: stand up, wait for go, walk, damp."""
     import time
@@ -190,17 +209,20 @@ def run(
         console.print(f"[yellow]{warning}[/]")
     lc, url = open_lcm(lcm_url)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
-    config = ControllerConfig(seconds=seconds, auto_go=yes, wait_timeout=wait_timeout,
-                              allow_extrapolation=allow_extrapolation)
+    config = ControllerConfig(
+        seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation
+    )
     clock = LockstepClock(config.period) if lockstep else time.monotonic
     ctrl = Controller(lc, pol, e, config, clock=clock, recorder=recorder, log=lambda m: console.print(m))
     if not quiet and not json_out:
-        console.print(f"run: policy {ctrl.telemetry.policy!r}, embodiment {e}, LCM {url or 'default'}"
-                      + (", lock-step" if lockstep else ""))
+        console.print(
+            f"run: policy {ctrl.telemetry.policy!r}, embodiment {e}, LCM {url or 'default'}"
+            + (", lock-step" if lockstep else "")
+        )
     show = not (quiet or json_out) and console.is_terminal
     dash = Dashboard(console) if show else None
     try:
-        with interrupt_to(ctrl), (dash if dash is not None else nullcontext()):
+        with interrupt_to(ctrl), dash if dash is not None else nullcontext():
             on_step = dash.update if dash is not None else None
             try:
                 if not ctrl.done:

@@ -439,9 +439,7 @@ class Controller:
         )
 
     def _send_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
-        data = encode_leg_control_command(
-            _ZERO12, _ZERO12, q_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd
-        )
+        data = encode_leg_control_command(_ZERO12, _ZERO12, q_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd)
         self.telemetry.publish(COMMAND, data)
 
     def _send_damping(self, now: float, event: int = 0) -> None:
@@ -470,9 +468,7 @@ class Controller:
         if check.event == SafetyEvent.TILT:
             self.fell = True
         self.events.append(
-            EventRecord(
-                int(check.event), check.event.label, check.detail, self.mode.name.lower(), self.elapsed(now)
-            )
+            EventRecord(int(check.event), check.event.label, check.detail, self.mode.name.lower(), self.elapsed(now))
         )
         self._log(f"SAFETY: {check.event.label}: {check.detail} -> damping")
         if action is not None:
@@ -551,9 +547,7 @@ class Controller:
         s = self.stats
         secs = self.policy_seconds()
         walls = s.policy_wall
-        loop_hz = (
-            (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and walls[-1] > walls[0] else 0.0
-        )
+        loop_hz = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and walls[-1] > walls[0] else 0.0
         jitter = [abs(v) for v in s.lateness_ms]
         period_jitter = [abs(v - self.config.period * 1e3) for v in s.period_ms]
         dist = self.distance()
@@ -700,9 +694,7 @@ def run_lockstep(
                 ctrl._refuse(f"no twin turn signal (eat_twin_status) within {limit:g} s", clock.next_tick())
             elif ctrl.active:
                 ctrl.trip(
-                    safety.Check(
-                        SafetyEvent.STALE_STATE, f"no lock-step turn signal for {limit:g} s (twin gone?)"
-                    ),
+                    safety.Check(SafetyEvent.STALE_STATE, f"no lock-step turn signal for {limit:g} s (twin gone?)"),
                     clock.next_tick(),
                 )
             # damping continues on the wall clock: the twin is not answering

@@ -28,8 +28,9 @@ def render(ctrl: Controller) -> Table:
     s = ctrl.summary()
     leg = ctrl.state.leg
     age = (ctrl.clock() - leg.received_at) * 1e3 if leg is not None else float("nan")
-    t = Table(title=f"eat-deploy  policy {s['policy']}  embodiment {tuple(s['embodiment'])}", show_header=False,
-              min_width=60)
+    t = Table(
+        title=f"eat-deploy  policy {s['policy']}  embodiment {tuple(s['embodiment'])}", show_header=False, min_width=60
+    )
     t.add_column("what", style="dim")
     t.add_column("value")
     t.add_row("mode", f"[{_MODE_STYLE[ctrl.mode]}]{ctrl.mode.name.lower()}[/]")

@@ -29,12 +29,12 @@ def load_morphology(path: str | Path) -> tuple[Embodiment, dict]:
     except json.JSONDecodeError as exc:
         raise UserError(f"{path} is not valid JSON: {exc}") from None
     if not isinstance(record, dict) or "embodiment" not in record:
-        raise UserError(f"{path}: a morphology record needs an \"embodiment\": [T, F, H] key (metres)")
+        raise UserError(f'{path}: a morphology record needs an "embodiment": [T, F, H] key (metres)')
     values = record["embodiment"]
     if not isinstance(values, list | tuple) or not all(
         isinstance(v, int | float) and not isinstance(v, bool) for v in values
     ):
-        raise UserError(f"{path}: \"embodiment\" must be a list of 3 numbers in metres, got {values!r}")
+        raise UserError(f'{path}: "embodiment" must be a list of 3 numbers in metres, got {values!r}')
     try:
         return Embodiment.from_sequence(values), record
     except EmbodimentError as exc:

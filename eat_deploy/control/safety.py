@@ -108,9 +108,7 @@ def check_staleness(
         return Check(SafetyEvent.STALE_STATE, f"no {what} received")
     age = now - received_at
     if age > timeout:
-        return Check(
-            SafetyEvent.STALE_STATE, f"{what} is {age * 1e3:.0f} ms old (limit {timeout * 1e3:.0f} ms)"
-        )
+        return Check(SafetyEvent.STALE_STATE, f"{what} is {age * 1e3:.0f} ms old (limit {timeout * 1e3:.0f} ms)")
     return OK
 
 
@@ -120,9 +118,7 @@ def check_tilt(rpy: np.ndarray, limit: float = TILT_LIMIT_RAD) -> Check:
     if not (np.isfinite(roll) and np.isfinite(pitch)):
         return Check(SafetyEvent.NON_FINITE, f"orientation is not finite (roll {roll}, pitch {pitch})")
     if abs(roll) >= limit or abs(pitch) >= limit:
-        return Check(
-            SafetyEvent.TILT, f"tilted: roll {roll:+.2f} rad, pitch {pitch:+.2f} rad (limit {limit} rad)"
-        )
+        return Check(SafetyEvent.TILT, f"tilted: roll {roll:+.2f} rad, pitch {pitch:+.2f} rad (limit {limit} rad)")
     return OK
 
 
@@ -146,8 +142,7 @@ def check_action(action: np.ndarray, limit: float = ACTION_LIMIT) -> Check:
     if abs(action[worst]) > limit:
         return Check(
             SafetyEvent.JOINT_POSITION_LIMIT,
-            f"action out of range: a[{worst}] ({robot.JOINT_NAMES[worst]}) = {action[worst]:.3g}, "
-            f"limit +-{limit:g}",
+            f"action out of range: a[{worst}] ({robot.JOINT_NAMES[worst]}) = {action[worst]:.3g}, limit +-{limit:g}",
         )
     return OK
 

@@ -31,9 +31,7 @@ def now_us() -> int:
 class LcmRecorder:
     """An LCM event log of everything in and out (``--log``)."""
 
-    def __init__(
-        self, path: str | Path, lc: lcm.LCM | None = None, own_channels: tuple[str, ...] = ()
-    ) -> None:
+    def __init__(self, path: str | Path, lc: lcm.LCM | None = None, own_channels: tuple[str, ...] = ()) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._log = lcm.EventLog(str(self.path), "w", overwrite=True)
@@ -68,9 +66,7 @@ class LcmRecorder:
 class Telemetry:
     """Publishes ``eat_telemetry_t`` and the PD command, and records both when logging."""
 
-    def __init__(
-        self, lc: lcm.LCM, policy: str, embodiment: np.ndarray, recorder: LcmRecorder | None = None
-    ) -> None:
+    def __init__(self, lc: lcm.LCM, policy: str, embodiment: np.ndarray, recorder: LcmRecorder | None = None) -> None:
         self.lc = lc
         self.recorder = recorder
         self.policy = policy

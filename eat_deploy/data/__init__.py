@@ -1,0 +1,1 @@
+"""Datasets for training EAT: the expert trajectory format and its reader."""

@@ -1,0 +1,178 @@
+"""The training environment: determinism, reward terms by hand, termination, randomisation, twin parity."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim_twin import robot
+from sim_twin.embodiment import PAPER_STOCK, Embodiment
+from sim_twin.env import EnvConfig, LeggedEnv, Randomization, base_height_target
+from sim_twin.policy_io import OBS_DIM, action_to_q_des
+from sim_twin.twin import JointCommand, Twin
+
+CLEAN = EnvConfig(obs_noise=0.0, nthread=1)
+
+
+def test_same_seed_same_episode():
+    envs = [LeggedEnv(PAPER_STOCK, 8, cfg=EnvConfig(nthread=1), seed=7) for _ in range(2)]
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        a = rng.normal(0, 0.5, (8, 12))
+        outs = [env.step(a) for env in envs]
+        np.testing.assert_array_equal(outs[0][0], outs[1][0])
+        np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    other = LeggedEnv(PAPER_STOCK, 8, cfg=EnvConfig(nthread=1), seed=8)
+    assert not np.array_equal(other.qpos, LeggedEnv(PAPER_STOCK, 8, cfg=EnvConfig(nthread=1), seed=7).qpos)
+    assert outs[0][0].shape == (8, OBS_DIM) and outs[0][0].dtype == np.float32
+
+
+def _one_env() -> LeggedEnv:
+    return LeggedEnv(PAPER_STOCK, 1, cfg=CLEAN, rand=Randomization.off(), seed=0)
+
+
+def test_reward_terms_by_hand():
+    env = _one_env()
+    roll = 0.2
+    env.qpos[0, :3] = [0.0, 0.0, 0.25]
+    env.qpos[0, 3:7] = [math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0]
+    q = robot.DEFAULT_POSE.copy()
+    q[0] = 1.58  # FR abad beyond 0.9 * 1.6
+    env.qpos[0, 7:] = q
+    # body-frame velocity (0.3, 0.1, 0.2): world = R v_body
+    c, s = math.cos(roll), math.sin(roll)
+    vb = np.array([0.3, 0.1, 0.2])
+    env.qvel[0, :3] = [vb[0], c * vb[1] - s * vb[2], s * vb[1] + c * vb[2]]
+    env.qvel[0, 3:6] = [0.1, -0.2, 0.4]
+    env.qvel[0, 6:] = 0.5
+    env.last_qd[:] = 0.3
+    env.torques = np.full((1, 12), 2.0)
+    env.actions = np.full((1, 12), 0.4)
+    env.last_actions = np.full((1, 12), 0.1)
+    env.feet_air_time[:] = [0.7, 0.3, 0.0, 0.0]
+    env.last_contacts[:] = False
+    env.contacts = np.array([[True, False, False, True]])
+    st = env.base_state()
+    np.testing.assert_allclose(st["v_body"][0], vb, atol=1e-12)
+    terms = env.reward_terms(st)
+    dt = 0.02
+    expect = {
+        "tracking_lin_vel": math.exp(-(0.2**2 + 0.1**2) / 0.25),
+        "tracking_ang_vel": math.exp(-(0.4**2) / 0.25),
+        "lin_vel_z": 0.04,
+        "ang_vel_xy": 0.01 + 0.04,
+        "orientation": math.sin(roll) ** 2,
+        "torques": 12 * 4.0,
+        "dof_acc": 12 * (0.2 / dt) ** 2,
+        "action_rate": 12 * 0.09,
+        "base_height": (0.25 - base_height_target(PAPER_STOCK)) ** 2,
+        "dof_pos_limits": 1.58 - 0.9 * 1.6,
+        # foot 0 lands after 0.7 + 0.02 s in the air; foot 3 had no air time; 1 and 2 still airborne
+        "feet_air_time": 0.7 + dt - 0.5,
+    }
+    for k, v in expect.items():
+        assert terms[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+    # air time: landed feet reset, airborne feet accumulate
+    np.testing.assert_allclose(env.feet_air_time[0], [0.0, 0.3 + dt, dt, 0.0])
+    # scaled, summed and clipped at >= 0 (only_positive_rewards)
+    total = sum(expect[k] * env.cfg.reward_scales[k] * dt for k in expect)
+    assert total < 0
+    env.feet_air_time[:] = [0.7, 0.3, 0.0, 0.0]
+    env.last_contacts[:] = False
+    rew, _ = env.compute_reward(st)
+    assert rew[0] == 0.0
+    env2 = LeggedEnv(PAPER_STOCK, 1, cfg=EnvConfig(obs_noise=0.0, nthread=1, only_positive_rewards=False),
+                     rand=Randomization.off())
+    for name in ("actions", "last_actions", "last_qd", "torques", "contacts"):
+        setattr(env2, name, getattr(env, name).copy())
+    env2.feet_air_time[:] = [0.7, 0.3, 0.0, 0.0]
+    rew2, _ = env2.compute_reward(st)
+    assert rew2[0] == pytest.approx(total, rel=1e-9)
+
+
+def test_base_height_target_follows_the_legs():
+    assert base_height_target(PAPER_STOCK) == pytest.approx(0.29)
+    tall = Embodiment(0.3, 0.3, 0.3)
+    assert base_height_target(tall) > base_height_target(PAPER_STOCK) + 0.05
+
+
+def test_termination_on_trunk_contact_tilt_and_timeout():
+    env = _one_env()
+    env.step(np.zeros((1, 12)))
+    # trunk lying on the ground
+    env.qpos[0, 2] = 0.03
+    _, _, term, to, info = env.step(np.zeros((1, 12)))
+    assert term[0] and not to[0] and list(info["done_ids"]) == [0]
+    assert env.episode_length[0] == 0 and env.qpos[0, 2] > 0.2  # reset in place
+    # tilted 70 deg high above the ground: the tilt limit (60 deg) terminates
+    for angle, expect in ((math.radians(70), True), (math.radians(40), False)):
+        env = _one_env()
+        env.qpos[0, 2] = 0.6
+        env.qpos[0, 3:7] = [math.cos(angle / 2), math.sin(angle / 2), 0, 0]
+        _, _, term, _, _ = env.step(np.zeros((1, 12)))
+        assert bool(term[0]) is expect
+    # time-out: flagged separately from termination (bootstrapped in PPO)
+    env = _one_env()
+    env.episode_length[:] = env.max_episode_length - 1
+    _, _, term, to, _ = env.step(np.zeros((1, 12)))
+    assert to[0] and not term[0]
+    assert env.max_episode_length == 1000
+
+
+def test_randomisation_ranges():
+    n = 400
+    r = Randomization()
+    env = LeggedEnv(PAPER_STOCK, n, cfg=EnvConfig(nthread=1), rand=r, seed=3)
+    assert env.friction.min() >= 0.5 and env.friction.max() <= 1.25 and np.ptp(env.friction) > 0.6
+    base_mass = LeggedEnv(PAPER_STOCK, 1, cfg=CLEAN, rand=Randomization.off()).models[0].body("trunk").mass[0]
+    masses = np.array([m.body("trunk").mass[0] for m in env.models])
+    assert np.all(np.abs(masses - base_mass - env.added_mass) < 1e-12)
+    assert env.added_mass.min() >= -1.0 and env.added_mass.max() <= 1.0
+    floor = env.models[0].geom("floor").id
+    np.testing.assert_allclose([m.geom_friction[floor, 0] for m in env.models], env.friction)
+    ratio = env.qpos[:, 7:] / robot.DEFAULT_POSE
+    assert ratio.min() >= 0.5 and ratio.max() <= 1.5 and ratio.min() < 0.55 and ratio.max() > 1.45
+    v = env.qvel[:, :6]
+    assert np.abs(v).max() <= 0.5 and np.abs(v).max() > 0.45
+    assert np.all(env.qvel[:, 6:] == 0)
+    noisy = r.noisy()
+    assert noisy.friction == pytest.approx((0.125, 1.625))
+    assert noisy.added_mass == pytest.approx((-2.0, 2.0)) and noisy.push_vel == 2 * r.push_vel
+    # pushes: base xy velocity set inside +-push_vel every push_interval
+    env = LeggedEnv(PAPER_STOCK, 4, cfg=EnvConfig(nthread=1), rand=Randomization(push_interval_s=0.04, push_vel=0.7))
+    assert env.push_every == 2
+
+
+def test_mixed_shapes_in_one_batch():
+    shapes = [PAPER_STOCK, Embodiment(0.2, 0.3, 0.25), Embodiment(0.4, 0.2, 0.3)]
+    env = LeggedEnv(shapes, 6, cfg=EnvConfig(nthread=2), seed=0)
+    assert [e for e in env.embodiments] == shapes * 2
+    feet = env.models[1].geom("FR_foot").id
+    assert env.models[1].geom_pos[feet][2] == pytest.approx(-0.3)
+    for _ in range(5):
+        obs, *_ = env.step(env.random_actions(0.3))
+    assert np.all(np.isfinite(obs))
+
+
+def test_env_matches_the_twin():
+    """Same model, same actuation law, same commands: the state agrees after 25 policy steps.
+
+    Tolerance 1e-9 (position [m, rad] and velocity): both run mj_step on the same model with
+    the same torques, so they agree to rounding.
+    """
+    cfg = EnvConfig(obs_noise=0.0, nthread=1)
+    env = LeggedEnv(PAPER_STOCK, 1, cfg=cfg, rand=Randomization.off(), seed=5)
+    twin = Twin(PAPER_STOCK, dt=cfg.dt)
+    twin.reset(qpos=env.qpos[0].copy())
+    twin.data.qvel[:] = env.qvel[0]
+    rng = np.random.default_rng(1)
+    for _ in range(25):
+        a = rng.normal(0, 0.5, (1, 12))
+        env.step(a)
+        twin.set_command(JointCommand.spi_debug(action_to_q_des(a[0]), np.full(12, robot.POLICY_KP),
+                                                  np.full(12, robot.POLICY_KD)))
+        twin.step(cfg.decimation)
+    np.testing.assert_allclose(env.qpos[0], twin.data.qpos, atol=1e-9)
+    np.testing.assert_allclose(env.qvel[0], twin.data.qvel, atol=1e-9)

@@ -93,6 +93,7 @@ class TwinServer:
         self.paused = False
         self.shutdown = False
         self.rtf = 0.0
+        self.last_error = ""
         self._pending_steps = 0
         self._log = lcm.EventLog(str(record), "w", overwrite=True) if record else None
         self._good_packets = 0
@@ -195,7 +196,11 @@ class TwinServer:
         except ValueError:
             self.stats.bad_commands += 1
             return
-        self.apply_control(msg)
+        try:
+            self.apply_control(msg)
+        except ValueError as exc:  # an invalid embodiment or terrain: refuse it, keep serving
+            self.stats.bad_commands += 1
+            self.last_error = str(exc)
 
     def apply_control(self, msg: eat_twin_control_t) -> None:
         """Act on one twin-control message (also used in-process)."""
@@ -209,7 +214,8 @@ class TwinServer:
         elif code == TwinControl.STEP:
             self._pending_steps += max(0, int(msg.n_steps))
         elif code == TwinControl.SET_EMBODIMENT:
-            t.set_embodiment(Embodiment.from_sequence(list(msg.embodiment)))
+            # float32 on the wire: round to the micrometre so 0.35 stays 0.35
+            t.set_embodiment(Embodiment.from_sequence([round(v, 6) for v in msg.embodiment]))
         elif code == TwinControl.PUSH:
             t.push(np.array(msg.push_velocity, dtype=np.float64))
         elif code == TwinControl.SET_TERRAIN:

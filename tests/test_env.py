@@ -157,10 +157,13 @@ def test_mixed_shapes_in_one_batch():
 
 
 def test_env_matches_the_twin():
-    """Same model, same actuation law, same commands: the state agrees after 25 policy steps.
+    """Same model builder, same PD law, same commands: the same motion within a stated tolerance.
 
-    Tolerance 1e-9 (position [m, rad] and velocity): both run mj_step on the same model with
-    the same torques, so they agree to rounding.
+    The env evaluates :func:`joint_torque` in NumPy before every substep (the kd term is
+    explicit); the twin programs the same law into MuJoCo's affine actuators (``NativePD``), so
+    implicitfast integrates kd implicitly.  At dt = 5 ms that difference is visible in the
+    first 20 ms after a reset and then stays small.  Tolerance after 50 policy steps (1 s) of
+    random commands: base position 1 cm, joint angles 0.03 rad, base orientation 0.02.
     """
     cfg = EnvConfig(obs_noise=0.0, nthread=1)
     env = LeggedEnv(PAPER_STOCK, 1, cfg=cfg, rand=Randomization.off(), seed=5)
@@ -168,11 +171,13 @@ def test_env_matches_the_twin():
     twin.reset(qpos=env.qpos[0].copy())
     twin.data.qvel[:] = env.qvel[0]
     rng = np.random.default_rng(1)
-    for _ in range(25):
-        a = rng.normal(0, 0.5, (1, 12))
+    kp, kd = np.full(12, robot.POLICY_KP), np.full(12, robot.POLICY_KD)
+    for _ in range(50):
+        a = rng.normal(0, 0.3, (1, 12))
         env.step(a)
-        twin.set_command(JointCommand.spi_debug(action_to_q_des(a[0]), np.full(12, robot.POLICY_KP),
-                                                  np.full(12, robot.POLICY_KD)))
+        twin.set_command(JointCommand.spi_debug(action_to_q_des(a[0]), kp, kd))
         twin.step(cfg.decimation)
-    np.testing.assert_allclose(env.qpos[0], twin.data.qpos, atol=1e-9)
-    np.testing.assert_allclose(env.qvel[0], twin.data.qvel, atol=1e-9)
+    np.testing.assert_allclose(env.qpos[0, :3], twin.data.qpos[:3], atol=0.01)
+    np.testing.assert_allclose(env.qpos[0, 3:7], twin.data.qpos[3:7], atol=0.02)
+    np.testing.assert_allclose(env.qpos[0, 7:], twin.data.qpos[7:], atol=0.03)
+    assert env.qpos[0, 2] > 0.15  # it did not just fall over in both

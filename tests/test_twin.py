@@ -86,3 +86,80 @@ def test_server_publishes_robot_messages_and_follows_spi_debug_cmd():
     server.advance(0.01)
     assert server.stats.bad_commands == 1
     server.close()
+
+
+def control(code, **fields):
+    from lcm_types import eat_twin_control_t
+
+    msg = eat_twin_control_t()
+    msg.command = code
+    for key, value in fields.items():
+        setattr(msg, key, value)
+    return msg.encode()
+
+
+def test_twin_control_messages_reset_pause_step_reshape_push_terrain_shutdown():
+    from sim_twin.server import TwinControl
+
+    lc = lcm.LCM("memq://")
+    server = TwinServer(Twin(), lc)
+    twin = server.twin
+    hold(twin)
+    server.advance(0.2)
+    vx = twin.data.qvel[0]
+    lc.publish("eat_twin_control", control(TwinControl.PUSH, push_velocity=[1.0, 0.0, 0.0]))
+    server.poll()
+    assert twin.data.qvel[0] == pytest.approx(vx + 1.0)
+    lc.publish("eat_twin_control", control(TwinControl.RESET))
+    server.poll()
+    assert twin.time == 0.0 and not twin.command.enabled
+    lc.publish("eat_twin_control", control(TwinControl.PAUSE))
+    lc.publish("eat_twin_control", control(TwinControl.STEP, n_steps=40))
+    server.poll()
+    assert server.paused and twin.physics_steps == 40
+    lc.publish("eat_twin_control", control(TwinControl.SET_EMBODIMENT, embodiment=[0.35, 0.2, 0.25]))
+    server.poll()
+    assert twin.embodiment == Embodiment(0.35, 0.2, 0.25)
+    lc.publish("eat_twin_control", control(TwinControl.SET_TERRAIN, terrain=1, step_height=0.1,
+                                           step_distance=0.6, friction=0.9))
+    server.poll()
+    assert twin.terrain.kind == "step" and twin.terrain.step_distance == pytest.approx(0.6)
+    lc.publish("eat_twin_control", control(TwinControl.SHUTDOWN))
+    server.run(seconds=10.0, pacing="free")  # returns at once on the shutdown message
+    assert server.shutdown and twin.time < 1.0
+    server.close()
+
+
+def test_lockstep_waits_for_the_controller_each_period():
+    """Lock-step: 20 ms of physics, a status message (the turn), then a wait for a command."""
+    from lcm_types import eat_twin_status_t
+
+    lc_twin = lcm.LCM("memq://")
+    server = TwinServer(Twin(), lc_twin)
+    turns: list[float] = []
+
+    def on_status(channel, data):
+        turns.append(eat_twin_status_t.decode(data).sim_time)
+        cmd = leg_control_command_lcmt()
+        cmd.q_des = robot.DEFAULT_POSE.tolist()
+        cmd.kp_joint, cmd.kd_joint = KP.tolist(), KD.tolist()
+        lc_twin.publish("spi_debug_cmd", cmd.encode())  # the controller's answer
+
+    lc_twin.subscribe("eat_twin_status", on_status)
+    server.run(seconds=0.2, pacing="lockstep", lockstep_timeout=1.0)
+    assert server.stats.commands >= 10 and not server.twin.fallen()
+    assert any(abs(t - 0.02 * k) < 1e-9 for t in turns for k in range(1, 10))
+    server.close()
+
+
+def test_invalid_twin_control_is_refused_and_the_server_keeps_running():
+    from sim_twin.server import TwinControl
+
+    lc = lcm.LCM("memq://")
+    server = TwinServer(Twin(), lc)
+    lc.publish("eat_twin_control", control(TwinControl.SET_EMBODIMENT, embodiment=[0.9, 0.2, 0.2]))
+    lc.publish("eat_twin_control", b"\x00" * 10)
+    server.poll()
+    assert server.stats.bad_commands == 2 and "physical range" in server.last_error
+    server.advance(0.01)
+    server.close()

@@ -45,7 +45,7 @@ def build_in_process(
     twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
     server = TwinServer(twin, lc)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
-    config = ControllerConfig(seconds=seconds, auto_go=True, **(config_overrides or {}))
+    config = ControllerConfig(**{"seconds": seconds, "auto_go": True, **(config_overrides or {})})
     ctrl = Controller(lc, policy, embodiment, config, clock=LockstepClock(config.period), recorder=recorder, log=log_fn)
     return InProcessLoop(server, ctrl), ctrl, server, recorder
 

@@ -1,0 +1,353 @@
+"""The controller in-process with the real twin over memq:// (real LCM, real MuJoCo, no mocks).
+
+Each test runs the same Controller as ``eat-deploy run`` against a TwinServer on one memq
+instance (InProcessLoop: twin 20 ms, controller step, ...), and watches the wire: what went
+out on spi_debug_cmd and eat_telemetry, decoded with the project's own types.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import lcm
+import mujoco
+import numpy as np
+import pytest
+
+from eat_deploy.commands.demo import build_in_process
+from eat_deploy.control import safety
+from eat_deploy.control.bench import TwinThread
+from eat_deploy.control.controller import Controller, ControllerConfig, ExitCode, Mode, StandPolicy, run_realtime
+from eat_deploy.control.safety import SafetyEvent
+from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
+from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
+from lcm_types import eat_telemetry_t, gamepad_lcmt, leg_control_data_lcmt, state_estimator_lcmt
+from lcm_types.fast import decode_leg_control_command
+from sim_twin import robot
+from sim_twin.embodiment import STOCK, Embodiment
+
+E = Embodiment(0.30, 0.20, 0.20)
+
+
+class Wire:
+    """Everything the controller sent, decoded (a second subscriber on the same memq instance)."""
+
+    def __init__(self, lc: lcm.LCM) -> None:
+        self.commands: list[dict] = []
+        self.telemetry: list[eat_telemetry_t] = []
+        lc.subscribe(COMMAND, lambda c, d: self.commands.append(decode_leg_control_command(d)))
+        lc.subscribe(TELEMETRY_CHANNEL, lambda c, d: self.telemetry.append(eat_telemetry_t.decode(d)))
+
+    def modes(self) -> list[int]:
+        return [t.mode for t in self.telemetry]
+
+    def damping(self) -> list[dict]:
+        return [c for c in self.commands if np.all(c["kp_joint"] == 0) and np.all(c["kd_joint"] > 0)]
+
+
+def make(policy=None, e=E, seconds=1.0, **overrides):
+    loop, ctrl, server, _ = build_in_process(policy or StandPolicy(), e, seconds=seconds, config_overrides=overrides)
+    return loop, ctrl, server, Wire(ctrl.lc)
+
+
+class NaNPolicy(StandPolicy):
+    """Walks in place with zeros, then emits NaN (a broken network)."""
+
+    name = "nan-after"
+
+    def __init__(self, after: int, value=np.nan) -> None:
+        super().__init__()
+        self.after, self.value, self.calls = after, value, 0
+
+    def act(self, obs):
+        self.calls += 1
+        out = np.zeros((obs.shape[0], 12), dtype=np.float32)
+        if self.calls > self.after:
+            out[:, 4] = self.value
+        return out
+
+
+class RangePolicy(StandPolicy):
+    name = "ranged"
+
+    def embodiment_range(self):
+        return np.array([0.2, 0.15, 0.15]), np.array([0.4, 0.25, 0.25])
+
+
+def run_until(loop, predicate, max_steps=2000):
+    for _ in range(max_steps):
+        if predicate():
+            return
+        loop.step()
+    raise AssertionError("condition not reached")
+
+
+def test_stand_up_interpolates_smoothly_to_the_default_pose():
+    loop, ctrl, server, wire = make(seconds=0.5)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.OK, ctrl.stop_reason
+    modes = wire.modes()
+    # modes go forward only: standing up, (ready), policy, damping, stopped
+    order = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+    assert order == [Mode.STANDING_UP, Mode.POLICY, Mode.DAMPING, Mode.STOPPED], order
+    stand = [t for t in wire.telemetry if t.mode == Mode.STANDING_UP]
+    q = np.array([t.q_des for t in stand])
+    # starts at the measured pose (the twin sagged for one period with legs disabled) ...
+    assert np.max(np.abs(q[0] - robot.DEFAULT_POSE)) < 0.2
+    # ... ends on the default pose, never overshoots, and moves in small steps
+    assert np.allclose(q[-1], robot.DEFAULT_POSE, atol=1e-6)
+    steps = np.abs(np.diff(q, axis=0))
+    assert steps.max() < 0.05
+    lo = np.minimum(q[0], robot.DEFAULT_POSE) - 1e-6
+    hi = np.maximum(q[0], robot.DEFAULT_POSE) + 1e-6
+    assert np.all((q >= lo) & (q <= hi))
+    assert len(stand) * ctrl.config.period >= ctrl.config.stand_min_s - 1e-9
+    # every stand-up and policy command uses the policy gains, the last one is damping
+    active = [c for c in wire.commands if c["kp_joint"][0] > 0]
+    assert all(np.allclose(c["kp_joint"], robot.POLICY_KP) and np.allclose(c["kd_joint"], robot.POLICY_KD)
+               for c in active)
+    last = wire.commands[-1]
+    assert np.all(last["kp_joint"] == 0) and np.allclose(last["kd_joint"], safety.DAMPING_KD)
+    # the twin stood
+    assert not server.twin.fallen()
+    assert server.twin.base_position[2] > 0.15
+    s = ctrl.summary()
+    assert s["seconds"] == pytest.approx(0.5) and s["policy_steps"] == 25 and s["safety_events"] == []
+    # telemetry sequence numbers are monotonic, one per step
+    seq = [t.sequence for t in wire.telemetry]
+    assert seq == list(range(len(seq)))
+
+
+def test_damping_on_stale_state():
+    loop, ctrl, server, wire = make(seconds=None)
+    run_until(loop, lambda: ctrl.mode == Mode.POLICY)
+    for _ in range(5):
+        loop.step()
+    while ctrl.lc.handle_timeout(0) > 0:  # what was sent so far reaches the wire
+        pass
+    n_before = len(wire.commands)
+    steps = 0
+    while not ctrl.done and steps < 50:
+        loop.step(advance_twin=False)  # the robot stops publishing
+        steps += 1
+    while ctrl.lc.handle_timeout(0) > 0:
+        pass
+    assert ctrl.exit_code == ExitCode.STALE
+    assert [e.code for e in ctrl.events] == [SafetyEvent.STALE_STATE]
+    after = wire.commands[n_before:]
+    # 20, 40 ms: still fresh and still the policy; 60 ms > 50 ms: damping from then on
+    assert len(after) >= 3
+    assert after[0]["kp_joint"][0] > 0 and after[1]["kp_joint"][0] > 0
+    assert all(np.all(c["kp_joint"] == 0) for c in after[2:])
+    tripped = [t for t in wire.telemetry if t.safety_event == SafetyEvent.STALE_STATE]
+    assert tripped and tripped[0].mode == Mode.DAMPING
+    assert wire.telemetry[-1].mode == Mode.STOPPED
+
+
+def test_nan_action_goes_to_damping():
+    loop, ctrl, server, wire = make(NaNPolicy(after=10), seconds=5.0)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.BAD_ACTION
+    assert ctrl.events[0].code == SafetyEvent.NON_FINITE and "action" in ctrl.events[0].detail
+    # no NaN ever reached the wire, and damping followed at once
+    assert all(np.all(np.isfinite(c["q_des"])) for c in wire.commands)
+    policy_cmds = [t for t in wire.telemetry if t.mode == Mode.POLICY]
+    assert len(policy_cmds) == 10
+    assert server.stats.bad_commands == 0
+    assert len(wire.damping()) >= 1 and wire.commands[len(wire.commands) - len(wire.damping())]["kp_joint"][0] == 0
+    assert ctrl.summary()["safety_events"][0]["name"] == "non finite"
+
+
+def test_out_of_range_action_goes_to_damping():
+    loop, ctrl, _, wire = make(NaNPolicy(after=3, value=1e6), seconds=5.0)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.BAD_ACTION and "out of range" in ctrl.events[0].detail
+    assert np.all(np.abs(np.array([c["q_des"] for c in wire.commands])) < 3.0)
+
+
+def _tilt(twin, roll: float) -> None:
+    q = np.empty(4)
+    mujoco.mju_axisAngle2Quat(q, np.array([1.0, 0.0, 0.0]), roll)
+    twin.data.qpos[3:7] = q
+    twin.data.qpos[2] += 0.05
+    mujoco.mj_forward(twin.model, twin.data)
+
+
+def test_refuses_to_start_tilted():
+    loop, ctrl, server, wire = make()
+    _tilt(server.twin, 0.7)
+    loop.run(max_steps=20)
+    assert ctrl.exit_code == ExitCode.REFUSED and "tilted" in ctrl.stop_reason
+    assert all(np.all(c["kp_joint"] == 0) for c in wire.commands)  # only damping was ever sent
+    assert Mode.STANDING_UP not in wire.modes()
+
+
+def test_tilt_during_the_run_trips():
+    loop, ctrl, server, wire = make(seconds=None)
+    run_until(loop, lambda: ctrl.mode == Mode.POLICY)
+    _tilt(server.twin, 0.8)
+    run_until(loop, lambda: ctrl.done, max_steps=50)
+    assert ctrl.exit_code == ExitCode.TILT and ctrl.events[0].code == SafetyEvent.TILT
+    assert ctrl.summary()["fell"] is True
+    assert any(t.safety_event == SafetyEvent.TILT for t in wire.telemetry)
+
+
+def test_a_push_that_topples_the_robot_trips_tilt():
+    loop, ctrl, server, wire = make(seconds=3.0)
+    run_until(loop, lambda: ctrl.mode == Mode.POLICY)
+    server.twin.push(np.array([0.0, 3.0, 0.0]))  # a hard sideways shove
+    loop.run()
+    assert ctrl.exit_code == ExitCode.TILT, ctrl.stop_reason
+    assert wire.damping()
+
+
+def test_malformed_packets_on_every_channel_are_counted_and_ignored():
+    loop, ctrl, server, wire = make(seconds=1.0)
+    lc = ctrl.lc
+    rng = np.random.default_rng(1)
+    good = {
+        LEG_DATA: leg_control_data_lcmt().encode(),
+        STATE_ESTIMATOR: state_estimator_lcmt().encode(),
+        GAMEPAD: gamepad_lcmt().encode(),
+    }
+    wrong = state_estimator_lcmt().encode()  # a valid message of another type
+    sent = dict.fromkeys((LEG_DATA, STATE_ESTIMATOR, GAMEPAD, TWIN_STATUS), 0)
+    nan_data = leg_control_data_lcmt()
+    nan_data.q = [float("nan")] * 12
+
+    def inject():
+        for ch in sent:
+            ref = good.get(ch, wrong)
+            packets = [
+                rng.bytes(int(rng.integers(0, 600))),  # random bytes
+                (wrong if ch != STATE_ESTIMATOR else good[LEG_DATA]),  # wrong fingerprint
+                ref[: len(ref) // 2],  # truncated
+                b"",
+            ]
+            if ch == LEG_DATA:
+                packets.append(nan_data.encode())  # decodes, but not a state
+            for p in packets:
+                lc.publish(ch, p)
+                sent[ch] += 1
+
+    steps = 0
+    while not ctrl.done:
+        inject()
+        loop.step()
+        steps += 1
+        assert steps < 500
+    assert ctrl.exit_code == ExitCode.OK, ctrl.stop_reason
+    assert ctrl.events == []
+    assert dict(ctrl.state.malformed) == sent
+    assert ctrl.summary()["malformed_packets"] == sent
+    assert not server.twin.fallen()
+
+
+def test_embodiment_outside_the_policy_range_is_refused():
+    loop, ctrl, server, wire = make(RangePolicy(), e=Embodiment(0.30, 0.30, 0.20))
+    assert ctrl.done and ctrl.exit_code == ExitCode.REFUSED and "front_tibia" in ctrl.stop_reason
+    loop.step()
+    assert wire.commands == []  # nothing was ever sent
+    loop, ctrl, server, wire = make(RangePolicy(), e=Embodiment(0.30, 0.30, 0.20), seconds=0.2,
+                                    allow_extrapolation=True)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.OK and ctrl.summary()["extrapolating"] is True
+
+
+def test_no_state_refuses_after_the_wait_timeout():
+    lc = lcm.LCM("memq://")
+    from eat_deploy.control.controller import LockstepClock
+
+    ctrl = Controller(lc, StandPolicy(), STOCK, ControllerConfig(wait_timeout=0.2, auto_go=True),
+                      clock=LockstepClock())
+    wire = Wire(lc)
+    for _ in range(30):
+        ctrl.step(ctrl.clock.next_tick())
+        ctrl.clock.advance()
+        while lc.handle_timeout(0) > 0:
+            pass
+        if ctrl.done:
+            break
+    assert ctrl.exit_code == ExitCode.REFUSED and "no fresh state" in ctrl.stop_reason
+    assert wire.commands and all(np.all(c["kp_joint"] == 0) for c in wire.commands)
+
+
+def test_gamepad_go_and_stop():
+    loop, ctrl, server, wire = make(seconds=None, auto_go=False)
+    run_until(loop, lambda: ctrl.mode == Mode.READY)
+    for _ in range(10):
+        loop.step()
+    assert ctrl.mode == Mode.READY  # waits for the operator
+    pad = gamepad_lcmt()
+    pad.a = 1
+    ctrl.lc.publish(GAMEPAD, pad.encode())
+    loop.step()
+    assert ctrl.mode == Mode.POLICY
+    for _ in range(5):
+        loop.step()
+    pad = gamepad_lcmt()
+    pad.b = 1
+    ctrl.lc.publish(GAMEPAD, pad.encode())
+    run_until(loop, lambda: ctrl.done, max_steps=30)
+    assert ctrl.exit_code == ExitCode.OK and "operator" in ctrl.stop_reason
+    assert ctrl.events[0].code == SafetyEvent.OPERATOR_STOP
+    assert wire.damping()
+
+
+def test_log_holds_every_channel_in_and_out(tmp_path):
+    path = tmp_path / "run.lcmlog"
+    loop, ctrl, server, rec = build_in_process(StandPolicy(), E, seconds=0.3, log=path)
+    loop.run()
+    rec.close()
+    channels: dict[str, int] = {}
+    for ev in lcm.EventLog(str(path), "r"):
+        channels[ev.channel] = channels.get(ev.channel, 0) + 1
+    for ch in (LEG_DATA, STATE_ESTIMATOR, "leg_control_command", "microstrain", TWIN_STATUS, COMMAND,
+               TELEMETRY_CHANNEL):
+        assert channels.get(ch, 0) > 0, (ch, channels)
+    # our own messages are logged once (when sent), not again when they loop back
+    assert channels[COMMAND] == ctrl.telemetry.sequence - 1 or channels[COMMAND] <= ctrl.telemetry.sequence
+
+
+@pytest.mark.skipif(os.cpu_count() is not None and os.cpu_count() < 2, reason="needs two cores for two threads")
+def test_realtime_watchdog_damps_within_60_ms_of_the_last_state():
+    """run_realtime (the `run` loop) against the twin in a thread: stop the twin mid-run."""
+    import threading
+
+    lc_twin, lc_ctrl = lcm.LCM("memq://"), lcm.LCM("memq://")
+    last_state = [0.0]
+    first_damping = [None]
+
+    def fwd(c, d):
+        last_state[0] = time.monotonic()
+        lc_ctrl.publish(c, d)
+
+    for ch in (LEG_DATA, STATE_ESTIMATOR):
+        lc_twin.subscribe(ch, fwd)
+
+    def on_cmd(c, d):
+        cmd = decode_leg_control_command(d)
+        if first_damping[0] is None and np.all(cmd["kp_joint"] == 0):
+            first_damping[0] = time.monotonic()
+
+    lc_ctrl.subscribe(COMMAND, on_cmd)
+    lc_ctrl.subscribe(COMMAND, lambda c, d: lc_twin.publish(c, d))
+    twin = TwinThread(lc_twin, STOCK)
+    ctrl = Controller(lc_ctrl, StandPolicy(), STOCK, ControllerConfig(auto_go=True), clock=time.monotonic)
+    twin.start()
+    killer = threading.Timer(2.0, twin.stop.set)
+    killer.start()
+    try:
+        run_realtime(ctrl)
+    finally:
+        twin.stop.set()
+        killer.cancel()
+        twin.join(2.0)
+        ctrl.close()
+    while lc_ctrl.handle_timeout(0) > 0:
+        pass
+    assert ctrl.exit_code == ExitCode.STALE
+    assert first_damping[0] is not None
+    gap = first_damping[0] - last_state[0]
+    assert 0.045 < gap < 0.060, gap

@@ -31,6 +31,9 @@ COMMAND_MODULES = [
     "eat_deploy.commands.collect",
     "eat_deploy.commands.run",
     "eat_deploy.commands.demo",
+    "eat_deploy.commands.evolve",
+    "eat_deploy.commands.learning",
+    "eat_deploy.commands.replay", "eat_deploy.commands.calibrate",
 ]
 
 for _name in COMMAND_MODULES:

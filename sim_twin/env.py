@@ -51,6 +51,9 @@ REWARD_SCALES = {
     "action_rate": -0.01,
     "dof_pos_limits": -10.0,
     "base_height": -30.0,
+    # project addition (not legged_gym): squared heading error against the start heading, the
+    # reward-side analogue of legged_gym's heading-command mode; the gate bounds heading drift
+    "heading": -1.0,
 }
 #: URDF joint ranges (abad, hip, knee) [rad], for the dof_pos_limits term
 JOINT_RANGE = np.array([1.6, 2.6, 2.6] * robot.NUM_LEGS)
@@ -109,7 +112,7 @@ class EnvConfig:
     episode_s: float = 20.0
     kp: float = robot.POLICY_KP
     kd: float = robot.POLICY_KD
-    tracking_sigma: float = 0.25
+    tracking_sigma: float = 0.1  # legged_gym 0.25; see docs/experts.md (speed plateau)
     soft_dof_pos_limit: float = 0.9
     tilt_limit_deg: float = 60.0
     only_positive_rewards: bool = True
@@ -183,7 +186,7 @@ class LeggedEnv:
         self.obs_dim = OBS_DIM + (3 if cfg.observe_command else 0)
         self.max_episode_length = cfg.max_episode_length
         self._build_models()
-        self.batch = mujoco.batch.Batch(self.models[0], nsim=n, nthread=cfg.nthread)
+        self.batch = mujoco.batch.Batch(self.models[0], nsim=n, nthread=cfg.nthread, persistent=True)
         self.batch.set_models(self.models)
         self.qpos = self.batch.bind("qpos")
         self.qvel = self.batch.bind("qvel")
@@ -364,6 +367,7 @@ class LeggedEnv:
             "dof_acc": np.sum(((self.last_qd - s["qd"]) / cfg.policy_dt) ** 2, axis=1),
             "action_rate": np.sum((self.last_actions - self.actions) ** 2, axis=1),
             "base_height": (s["pos"][:, 2] - self.height_target) ** 2,
+            "heading": yaw_of(s["quat"]) ** 2,  # resets start at yaw 0
         }
         lim = cfg.soft_dof_pos_limit * JOINT_RANGE
         q = s["q"]

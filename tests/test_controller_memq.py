@@ -18,7 +18,15 @@ import pytest
 from eat_deploy.commands.demo import build_in_process
 from eat_deploy.control import safety
 from eat_deploy.control.bench import TwinThread
-from eat_deploy.control.controller import Controller, ControllerConfig, ExitCode, Mode, StandPolicy, run_realtime
+from eat_deploy.control.controller import (
+    Controller,
+    ControllerConfig,
+    ExitCode,
+    Mode,
+    StandPolicy,
+    run_realtime,
+    set_realtime_priority,
+)
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
@@ -59,6 +67,9 @@ class NaNPolicy(StandPolicy):
     def __init__(self, after: int, value=np.nan) -> None:
         super().__init__()
         self.after, self.value, self.calls = after, value, 0
+
+    def reset(self, embodiments):
+        self.calls = 0  # counted from the go (the controller warms the policy up first)
 
     def act(self, obs):
         self.calls += 1
@@ -105,8 +116,9 @@ def test_stand_up_interpolates_smoothly_to_the_default_pose():
     assert len(stand) * ctrl.config.period >= ctrl.config.stand_min_s - 1e-9
     # every stand-up and policy command uses the policy gains, the last one is damping
     active = [c for c in wire.commands if c["kp_joint"][0] > 0]
-    assert all(np.allclose(c["kp_joint"], robot.POLICY_KP) and np.allclose(c["kd_joint"], robot.POLICY_KD)
-               for c in active)
+    assert all(
+        np.allclose(c["kp_joint"], robot.POLICY_KP) and np.allclose(c["kd_joint"], robot.POLICY_KD) for c in active
+    )
     last = wire.commands[-1]
     assert np.all(last["kp_joint"] == 0) and np.allclose(last["kd_joint"], safety.DAMPING_KD)
     # the twin stood
@@ -249,8 +261,9 @@ def test_embodiment_outside_the_policy_range_is_refused():
     assert ctrl.done and ctrl.exit_code == ExitCode.REFUSED and "front_tibia" in ctrl.stop_reason
     loop.step()
     assert wire.commands == []  # nothing was ever sent
-    loop, ctrl, server, wire = make(RangePolicy(), e=Embodiment(0.30, 0.30, 0.20), seconds=0.2,
-                                    allow_extrapolation=True)
+    loop, ctrl, server, wire = make(
+        RangePolicy(), e=Embodiment(0.30, 0.30, 0.20), seconds=0.2, allow_extrapolation=True
+    )
     loop.run()
     assert ctrl.exit_code == ExitCode.OK and ctrl.summary()["extrapolating"] is True
 
@@ -259,8 +272,7 @@ def test_no_state_refuses_after_the_wait_timeout():
     lc = lcm.LCM("memq://")
     from eat_deploy.control.controller import LockstepClock
 
-    ctrl = Controller(lc, StandPolicy(), STOCK, ControllerConfig(wait_timeout=0.2, auto_go=True),
-                      clock=LockstepClock())
+    ctrl = Controller(lc, StandPolicy(), STOCK, ControllerConfig(wait_timeout=0.2, auto_go=True), clock=LockstepClock())
     wire = Wire(lc)
     for _ in range(30):
         ctrl.step(ctrl.clock.next_tick())
@@ -303,11 +315,30 @@ def test_log_holds_every_channel_in_and_out(tmp_path):
     channels: dict[str, int] = {}
     for ev in lcm.EventLog(str(path), "r"):
         channels[ev.channel] = channels.get(ev.channel, 0) + 1
-    for ch in (LEG_DATA, STATE_ESTIMATOR, "leg_control_command", "microstrain", TWIN_STATUS, COMMAND,
-               TELEMETRY_CHANNEL):
+    for ch in (
+        LEG_DATA,
+        STATE_ESTIMATOR,
+        "leg_control_command",
+        "microstrain",
+        TWIN_STATUS,
+        COMMAND,
+        TELEMETRY_CHANNEL,
+    ):
         assert channels.get(ch, 0) > 0, (ch, channels)
+    # lcm-logplayer (the standard tool) plays it; onto a private memq:// instance, so no network
+    import shutil
+    import subprocess
+
+    player = shutil.which("lcm-logplayer")
+    if player is not None:
+        r = subprocess.run(
+            [player, "-v", "-s", "1000", "-l", "memq://", str(path)], capture_output=True, text=True, timeout=60
+        )
+        assert r.returncode == 0, r.stderr
+        assert "spi_debug_cmd" in r.stdout + r.stderr and "eat_telemetry" in r.stdout + r.stderr
     # our own messages are logged once (when sent), not again when they loop back
-    assert channels[COMMAND] == ctrl.telemetry.sequence - 1 or channels[COMMAND] <= ctrl.telemetry.sequence
+    assert channels[COMMAND] == ctrl.commands_sent
+    assert channels[TELEMETRY_CHANNEL] == ctrl.telemetry.sequence
 
 
 @pytest.mark.skipif(os.cpu_count() is not None and os.cpu_count() < 2, reason="needs two cores for two threads")
@@ -334,13 +365,17 @@ def test_realtime_watchdog_damps_within_60_ms_of_the_last_state():
     lc_ctrl.subscribe(COMMAND, on_cmd)
     lc_ctrl.subscribe(COMMAND, lambda c, d: lc_twin.publish(c, d))
     twin = TwinThread(lc_twin, STOCK)
+    twin.rt_priority = 49  # as `bench loop`: real-time priority where permitted (root), else normal
     ctrl = Controller(lc_ctrl, StandPolicy(), STOCK, ControllerConfig(auto_go=True), clock=time.monotonic)
     twin.start()
     killer = threading.Timer(2.0, twin.stop.set)
     killer.start()
+    rt_problem = set_realtime_priority(50)
     try:
         run_realtime(ctrl)
     finally:
+        if rt_problem is None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         twin.stop.set()
         killer.cancel()
         twin.join(2.0)
@@ -351,3 +386,195 @@ def test_realtime_watchdog_damps_within_60_ms_of_the_last_state():
     assert first_damping[0] is not None
     gap = first_damping[0] - last_state[0]
     assert 0.045 < gap < 0.060, gap
+
+
+# --- the CLI, over memq only (no network) ---------------------------------------------------------
+def _cli(*args, **kw):
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TERM="dumb", PYTHONUNBUFFERED="1")
+    env.pop("LCM_DEFAULT_URL", None)
+    return subprocess.run(
+        [sys.executable, "-m", "eat_deploy.cli", *args], capture_output=True, text=True, env=env, timeout=60, **kw
+    )
+
+
+def test_demo_cli_json():
+    import json
+
+    r = _cli("demo", "--seconds", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    for key in (
+        "distance_m",
+        "fell",
+        "seconds",
+        "loop_hz",
+        "deadline_misses",
+        "inference_p50_ms",
+        "inference_p99_ms",
+        "state_to_command_p99_ms",
+        "safety_events",
+        "policy",
+        "embodiment",
+    ):
+        assert key in s, key
+    assert s["seconds"] == pytest.approx(1.0) and s["fell"] is False and s["safety_events"] == []
+
+
+def test_demo_ctrl_c_damps_and_exits_130():
+    import signal
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TERM="dumb", PYTHONUNBUFFERED="1")
+    p = subprocess.Popen(
+        [sys.executable, "-m", "eat_deploy.cli", "demo", "--seconds", "600", "--json"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # wait until the policy runs (its log line on stderr)
+        line = p.stderr.readline()
+        if not line or "running" in line:
+            break
+    time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    import json
+
+    s = json.loads(out)
+    assert s["exit_code"] == 130 and "interrupted" in s["stop_reason"]
+
+
+def test_run_cli_usage_errors_and_refusal(tmp_path):
+    r = _cli("run", "--policy", "stand", "--lcm-url", "memq://")
+    assert r.returncode == 2 and "--embodiment" in r.stderr
+    r = _cli("run", "--policy", "no-such-policy", "--embodiment", "0.3,0.2,0.2", "--lcm-url", "memq://")
+    assert r.returncode == 2 and "no policy named" in r.stderr
+    r = _cli("run", "--policy", "stand", "--embodiment", "0.3,0.9,0.2", "--lcm-url", "memq://")
+    assert r.returncode == 2 and "outside the physical range" in r.stderr
+    r = _cli("run", "--policy", "stand", "--embodiment", "0.3,0.2,0.2", "--lcm-url", "bogus://x")
+    assert r.returncode == 2
+    r = _cli("run", "--policy", "stand", "--embodiment", "0.3,0.2,0.2", "--morphology", "x.json")
+    assert r.returncode == 2 and "not both" in r.stderr
+    # nobody publishes on a private memq instance: no fresh state -> refused (3), damping sent
+    import json
+
+    r = _cli(
+        "run",
+        "--policy",
+        "stand",
+        "--embodiment",
+        "0.3,0.2,0.2",
+        "--lcm-url",
+        "memq://",
+        "--yes",
+        "--json",
+        "--wait-timeout",
+        "0.3",
+    )
+    assert r.returncode == 3, r.stderr
+    s = json.loads(r.stdout)
+    assert s["exit_code"] == 3 and "no fresh state" in s["stop_reason"]
+
+    # the embodiment can come from a morphology record
+    record = tmp_path / "build.json"
+    record.write_text(json.dumps({"embodiment": [0.3, 0.25, 0.2], "note": "long front tubes"}))
+    r = _cli(
+        "run",
+        "--policy",
+        "stand",
+        "--morphology",
+        str(record),
+        "--lcm-url",
+        "memq://",
+        "--yes",
+        "--json",
+        "--wait-timeout",
+        "0.2",
+    )
+    assert r.returncode == 3 and json.loads(r.stdout)["embodiment"] == [0.3, 0.25, 0.2]
+
+
+class SlowPolicy(StandPolicy):
+    name = "slow"
+
+    def act(self, obs):
+        time.sleep(0.03)
+        return super().act(obs)
+
+
+def test_slow_inference_trips_in_wall_clock_runs():
+    loop, ctrl, _, wire = make(SlowPolicy(), seconds=2.0, inference_limit_s=0.02)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.OVERRUN and ctrl.events[0].code == SafetyEvent.INFERENCE_OVERRUN
+    assert wire.damping()
+
+
+def test_observation_is_built_from_the_right_fields():
+    """Decode the robot's messages independently (generated classes) and rebuild each observation."""
+    from eat_deploy.policy.expert import ExpertPolicy
+    from sim_twin.policy_io import build_observation, projected_gravity
+
+    rng = np.random.default_rng(3)
+    layers = [
+        (rng.normal(0, 0.2, (32, 45)).astype(np.float32), np.zeros(32, np.float32)),
+        (rng.normal(0, 0.1, (12, 32)).astype(np.float32), np.zeros(12, np.float32)),
+    ]
+    policy = ExpertPolicy(layers, {"kind": "expert-mlp"}, name="rnd")
+    loop, ctrl, server, wire = make(policy, seconds=1.0)
+    latest = {}
+    ctrl.lc.subscribe(LEG_DATA, lambda c, d: latest.__setitem__("leg", leg_control_data_lcmt.decode(d)))
+    ctrl.lc.subscribe(STATE_ESTIMATOR, lambda c, d: latest.__setitem__("se", state_estimator_lcmt.decode(d)))
+    expected, last_action = [], np.zeros(12)
+    while not ctrl.done:
+        loop.step()
+        while ctrl.lc.handle_timeout(0) > 0:
+            pass
+        t = wire.telemetry[-1]
+        if t.mode == Mode.POLICY:
+            leg, se = latest["leg"], latest["se"]
+            obs = build_observation(
+                np.array(se.vBody),
+                np.array(se.omegaBody),
+                projected_gravity(np.array(se.quat)),
+                np.array(leg.q),
+                np.array(leg.qd),
+                last_action,
+            )
+            expected.append((obs, np.array(t.observation)))
+            last_action = np.array(t.action)
+    assert len(expected) == 50
+    for mine, theirs in expected:
+        assert np.allclose(mine, theirs, atol=1e-5)
+    # and the robot really moved (a non-trivial check)
+    assert np.ptp(np.array([e[1][9:21] for e in expected])) > 0.02  # joint positions changed
+
+
+class RaisingPolicy(NaNPolicy):
+    name = "raises"
+
+    def act(self, obs):
+        self.calls += 1
+        if self.after is None or self.calls > self.after:
+            raise RuntimeError("CUDA out of memory (simulated)")
+        return np.zeros((obs.shape[0], 12), dtype=np.float32)
+
+
+def test_a_policy_that_cannot_run_is_refused_before_anything_moves():
+    loop, ctrl, _, wire = make(RaisingPolicy(after=None))
+    assert ctrl.done and ctrl.exit_code == ExitCode.REFUSED and "warm-up" in ctrl.stop_reason
+    loop.step()
+    assert wire.commands == []
+
+
+def test_a_policy_exception_mid_run_goes_to_damping():
+    loop, ctrl, _, wire = make(RaisingPolicy(after=5), seconds=3.0)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.BAD_ACTION and "RuntimeError" in ctrl.events[0].detail
+    assert wire.damping()

@@ -59,8 +59,8 @@ def test_reward_terms_by_hand():
     terms = env.reward_terms(st)
     dt = 0.02
     expect = {
-        "tracking_lin_vel": math.exp(-(0.2**2 + 0.1**2) / 0.25),
-        "tracking_ang_vel": math.exp(-(0.4**2) / 0.25),
+        "tracking_lin_vel": math.exp(-(0.2**2 + 0.1**2) / 0.1),
+        "tracking_ang_vel": math.exp(-(0.4**2) / 0.1),
         "lin_vel_z": 0.04,
         "ang_vel_xy": 0.01 + 0.04,
         "orientation": math.sin(roll) ** 2,
@@ -71,6 +71,7 @@ def test_reward_terms_by_hand():
         "dof_pos_limits": 1.58 - 0.9 * 1.6,
         # foot 0 lands after 0.7 + 0.02 s in the air; foot 3 had no air time; 1 and 2 still airborne
         "feet_air_time": 0.7 + dt - 0.5,
+        "heading": 0.0,  # a pure roll keeps the start heading
     }
     for k, v in expect.items():
         assert terms[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
@@ -90,6 +91,15 @@ def test_reward_terms_by_hand():
     env2.feet_air_time[:] = [0.7, 0.3, 0.0, 0.0]
     rew2, _ = env2.compute_reward(st)
     assert rew2[0] == pytest.approx(total, rel=1e-9)
+
+
+def test_heading_term():
+    env = _one_env()
+    yaw = 0.3
+    env.qpos[0, 3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    assert env.reward_terms(env.base_state())["heading"] == pytest.approx(yaw**2)
+    env.qpos[0, 3:7] = [math.cos(-3.0 / 2), 0.0, 0.0, math.sin(-3.0 / 2)]
+    assert env.reward_terms(env.base_state())["heading"] == pytest.approx(9.0)
 
 
 def test_base_height_target_follows_the_legs():

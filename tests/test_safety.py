@@ -106,10 +106,22 @@ def test_morphology_record(tmp_path):
     p.write_text(json.dumps({"embodiment": [0.3, 0.25, 0.2], "parts": {"front": "tube-250"}}))
     e, record = load_morphology(p)
     assert e == Embodiment(0.3, 0.25, 0.2) and record["parts"]["front"] == "tube-250"
-    for text in ("{}", "[1, 2]", "not json", json.dumps({"embodiment": [0.3, 0.2]}),
-                 json.dumps({"embodiment": [0.3, 0.9, 0.2]}), json.dumps({"embodiment": ["a", 1, 2]})):
+    for text in (
+        "{}",
+        "[1, 2]",
+        "not json",
+        json.dumps({"embodiment": [0.3, 0.2]}),
+        json.dumps({"embodiment": [0.3, 0.9, 0.2]}),
+        json.dumps({"embodiment": ["a", 1, 2]}),
+    ):
         p.write_text(text)
         with pytest.raises(UserError):
             load_morphology(p)
     with pytest.raises(UserError):
         load_morphology(tmp_path / "missing.json")
+
+
+def test_inference_time_limit():
+    assert safety.check_inference_time(0.049).ok
+    assert safety.check_inference_time(0.051).event == SafetyEvent.INFERENCE_OVERRUN
+    assert safety.check_inference_time(10.0, None).ok  # lock-step: not checked

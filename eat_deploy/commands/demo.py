@@ -45,7 +45,9 @@ def build_in_process(
     twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
     server = TwinServer(twin, lc)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
-    config = ControllerConfig(**{"seconds": seconds, "auto_go": True, **(config_overrides or {})})
+    config = ControllerConfig(
+        **{"seconds": seconds, "auto_go": True, "inference_limit_s": None, **(config_overrides or {})}
+    )
     ctrl = Controller(lc, policy, embodiment, config, clock=LockstepClock(config.period), recorder=recorder, log=log_fn)
     return InProcessLoop(server, ctrl), ctrl, server, recorder
 
@@ -84,7 +86,7 @@ def demo(
         seconds=seconds,
         terrain=terrain,
         log=log,
-        log_fn=(lambda m: console.print(m)) if not json_out else None,
+        log_fn=lambda m: console.print(m),  # stderr: the --json object alone is on stdout
         config_overrides={"allow_extrapolation": allow_extrapolation},
     )
     show = not (quiet or json_out) and console.is_terminal

@@ -152,7 +152,10 @@ def evaluate(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float = 20
     shapes = [s if isinstance(s, Embodiment) else Embodiment.from_sequence(s) for s in shapes]
     k = len(shapes)
     emb = [shapes[i] for i in range(k) for _ in range(episodes)]
-    cfg = EnvConfig(dt=dt, decimation=decimation, episode_s=seconds, obs_noise=0.0, nthread=nthread)
+    # standing start: joints randomised as in training, base at rest (a random yaw-rate kick at
+    # reset would add heading change the policy cannot see or undo)
+    cfg = EnvConfig(dt=dt, decimation=decimation, episode_s=seconds, obs_noise=0.0, nthread=nthread,
+                    reset_base_vel=0.0)
     env = LeggedEnv(emb, cfg=cfg, rand=Randomization.off(), seed=seed)
     n, steps = env.num_envs, env.max_episode_length
     obs = env.reset()
@@ -262,6 +265,7 @@ def train_one(job: dict) -> dict:
     max_steps = int(job.get("max_steps", 8_000_000))
     screen_every = int(job.get("screen_every", 10))
     stop_file = job.get("stop_file")
+    gate_eps, gate_s = int(job.get("gate_episodes", GATE_EPISODES)), float(job.get("gate_seconds", 20.0))
     best, passed, last_gate = None, False, None
     obs = venv.get_observations()
     alg.train_mode()
@@ -305,8 +309,8 @@ def train_one(job: dict) -> dict:
             screen = evaluate([act_fn], [e], episodes=8, seconds=6.0, seed=it, dt=cfg.dt,
                               decimation=cfg.decimation)[0]
             print(f"  screen {json.dumps(screen)}", file=log, flush=True)
-            if screen["pass"]:
-                gate = evaluate([act_fn], [e], episodes=GATE_EPISODES, seconds=20.0, seed=4321, dt=cfg.dt,
+            if screen_ok(screen):
+                gate = evaluate([act_fn], [e], episodes=gate_eps, seconds=gate_s, seed=4321, dt=cfg.dt,
                                 decimation=cfg.decimation)[0]
                 last_gate = gate
                 print(f"  gate {json.dumps(gate)}", file=log, flush=True)
@@ -324,7 +328,7 @@ def train_one(job: dict) -> dict:
     wall = wall_prev + time.time() - t0
     if best is None or (passed and best[0] is not last_gate and last_gate["pass"]):
         layers = actor_layers(alg)
-        gate = last_gate or evaluate([act_fn], [e], episodes=GATE_EPISODES, seconds=20.0, seed=4321,
+        gate = last_gate or evaluate([act_fn], [e], episodes=gate_eps, seconds=gate_s, seed=4321,
                                      dt=cfg.dt, decimation=cfg.decimation)[0]
     else:
         gate, layers = best[0], best[1]
@@ -343,6 +347,13 @@ def train_one(job: dict) -> dict:
     return {"name": name, "shape": e.to_list(), "steps": steps, "wall_s": round(wall, 1), "parent": parent,
             "gate": gate, "pass": bool(gate["pass"]), "run_dir": str(run_dir), "stopped": not passed and
             steps < max_steps, "total_s": round(time.time() - t_start, 1)}
+
+
+def screen_ok(m: dict) -> bool:
+    """Relaxed gate for the short screen: only decides whether the full gate is worth running."""
+    target = FORWARD_SPEED() * m["seconds"]
+    return bool(m["distance_m"] >= 0.6 * target and m["fall_rate"] <= 0.125 and min(m["duty"]) >= GATE_MIN_DUTY
+                and m["heading_drift_deg"] <= 2 * GATE_MAX_DRIFT_DEG * m["seconds"] / 20.0)
 
 
 class TensorDictLike(dict):
@@ -502,7 +513,8 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
             stop.unlink(missing_ok=True)
             job, res = max(results, key=lambda jr: (jr[1]["pass"], jr[1]["gate"]["score"]))
             # export the winner under the shape's name
-            _export_from_run(Path(res["run_dir"]), out_dir / res["name"], res)
+            _export_from_run(Path(res["run_dir"]), out_dir / res["name"], res,
+                             overrides.get("gate_episodes", GATE_EPISODES), overrides.get("gate_seconds", 20.0))
             res["wall_s"] = round(max(r["wall_s"] for _, r in results), 1)
             res["steps"] = int(sum(r["steps"] for _, r in results))
             res["note"] = f"root: best of {len(results)} seeds raced in parallel; steps summed over seeds"
@@ -517,7 +529,8 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
                 par = choose_parent(shape, done_list)
                 job = {**base, "shape": shape, "name": shape_name(shape), "seed": 0, "resume": resume,
                        "parent": par["run_dir"] if par else None,
-                       "max_steps": overrides.get("child_max_steps", 3_000_000)}
+                       "max_steps": overrides.get("child_max_steps", 1_500_000),
+                       "screen_every": overrides.get("child_screen_every", 5)}
                 running[pool.submit(job)] = job
                 status("children")
             for f, res in pool.wait(list(running)):
@@ -530,7 +543,8 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
     return manifest
 
 
-def _export_from_run(run: Path, out: Path, res: dict) -> None:
+def _export_from_run(run: Path, out: Path, res: dict, episodes: int = GATE_EPISODES,
+                     seconds: float = 20.0) -> None:
     """Export a run's checkpoint actor (the root race trains without exporting)."""
     import torch
 
@@ -553,7 +567,7 @@ def _export_from_run(run: Path, out: Path, res: dict) -> None:
     from eat_deploy.policy.expert import load_expert
 
     pol = load_expert(out, json.loads((out / "config.json").read_text()))
-    res["gate"] = evaluate([pol.act], [e])[0]
+    res["gate"] = evaluate([pol.act], [e], episodes=episodes, seconds=seconds)[0]
     res["pass"] = res["gate"]["pass"]
     cfg = json.loads((out / "config.json").read_text())
     cfg["gate"] = res["gate"]
@@ -580,6 +594,23 @@ def check_experts(experts_dir: Path = EXPERTS_DIR, episodes: int = GATE_EPISODES
             "paper27" else len(res)}
 
 
+def markdown_table(res: dict, manifest: dict) -> str:
+    """The per-expert table of docs/experts.md: gate metrics plus training cost."""
+    by_shape = {tuple(r["shape"]): r for r in manifest["experts"]}
+    rows = ["| shape (T, F, H) | distance m | fall rate | duty FR FL HR HL | heading drift deg | pass | steps | "
+            "wall-clock s | parent |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for m in res["experts"]:
+        r = by_shape.get(tuple(m["shape"]), {})
+        parent = Path(r["parent"]).name if r.get("parent") else "scratch"
+        rows.append(f"| {tuple(m['shape'])} | {m['distance_m']:.2f} | {m['fall_rate']:.2f} | "
+                    f"{' '.join(f'{d:.2f}' for d in m['duty'])} | {m['heading_drift_deg']:.1f} | "
+                    f"{'yes' if m['pass'] else 'no'} | {r.get('steps', 0):,} | {r.get('wall_s', 0):.0f} | {parent} |")
+    rows.append("")
+    rows.append(f"{res['passed']}/{res['total']} pass; total {manifest.get('total_steps', 0):,} steps, "
+                f"{manifest.get('total_wall_s', 0) / 60:.1f} min wall-clock for the registry.")
+    return "\n".join(rows)
+
+
 # --------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------
@@ -596,7 +627,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         ray: str = typer.Option(None, "--ray", help="Ray cluster address: run the jobs there"),
         out: Path = typer.Option(EXPERTS_DIR, help="expert registry folder"),
         runs: Path = typer.Option(RUNS_DIR, help="checkpoints and logs"),
-        max_steps: int = typer.Option(3_000_000, help="step cap per warm-started expert"),
+        max_steps: int = typer.Option(1_500_000, help="step cap per warm-started expert"),
         root_max_steps: int = typer.Option(10_000_000, help="step cap for the from-scratch root"),
     ) -> None:
         """Train one expert per shape (root from scratch, the rest warm-started), gated."""
@@ -626,11 +657,15 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         experts: Path = typer.Option(EXPERTS_DIR, help="expert registry folder"),
         episodes: int = typer.Option(GATE_EPISODES),
         as_json: bool = typer.Option(False, "--json"),
+        markdown: bool = typer.Option(False, "--markdown", help="print the docs/experts.md table"),
     ) -> None:
         """Quality gate: every expert on its own shape, 20 s deterministic episodes."""
         res = check_experts(experts, episodes)
         if as_json:
             print(json.dumps(res))
+            return
+        if markdown:
+            print(markdown_table(res, load_manifest(Path(experts))))
             return
         from rich.console import Console
         from rich.table import Table

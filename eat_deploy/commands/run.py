@@ -2,7 +2,7 @@
 
 Exit codes (docs/robot.md): 0 ok, 1 internal error, 2 usage error, 3 refused to start
 (stale/tilted/embodiment outside the policy's range), 4 stale state during the run, 5 tilt,
-6 bad action (NaN/Inf/out of range), 130 Ctrl-C.
+6 bad action (NaN/Inf/out of range), 7 policy inference too slow (> 50 ms), 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -182,6 +182,13 @@ def run(
     wait_timeout: Annotated[
         float, typer.Option(help="Refuse to start if no fresh state arrives within this many seconds.")
     ] = 5.0,
+    rt_priority: Annotated[
+        int,
+        typer.Option(
+            help="Run the control loop at SCHED_FIFO priority N (1-99; needs "
+            "root or CAP_SYS_NICE). 0: normal scheduling."
+        ),
+    ] = 0,
 ) -> None:
     """Run a policy on the Mini Cheetah (or its twin) over LCM: stand up, wait for go, walk, damp."""
     import time
@@ -191,9 +198,11 @@ def run(
     from eat_deploy.control.controller import (
         Controller,
         ControllerConfig,
+        ExitCode,
         LockstepClock,
         run_lockstep,
         run_realtime,
+        set_realtime_priority,
     )
     from eat_deploy.control.dashboard import Dashboard
     from eat_deploy.control.state import COMMAND
@@ -212,6 +221,8 @@ def run(
     config = ControllerConfig(
         seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation
     )
+    if lockstep:
+        config.inference_limit_s = None  # simulated time waits for the policy
     clock = LockstepClock(config.period) if lockstep else time.monotonic
     ctrl = Controller(lc, pol, e, config, clock=clock, recorder=recorder, log=lambda m: console.print(m))
     if not quiet and not json_out:
@@ -219,6 +230,9 @@ def run(
             f"run: policy {ctrl.telemetry.policy!r}, embodiment {e}, LCM {url or 'default'}"
             + (", lock-step" if lockstep else "")
         )
+    problem = set_realtime_priority(rt_priority)
+    if problem:
+        console.print(f"[yellow]warning: {problem}; running at normal priority[/]")
     show = not (quiet or json_out) and console.is_terminal
     dash = Dashboard(console) if show else None
     try:
@@ -230,6 +244,11 @@ def run(
                         run_lockstep(ctrl, on_step=on_step)
                     else:
                         run_realtime(ctrl, keyboard=not yes, on_step=on_step)
+            except Exception:  # a bug: damping first, then say what happened (exit 1)
+                emergency_damping(ctrl)
+                console.print_exception()
+                ctrl.exit_code = ExitCode.ERROR
+                ctrl.stop_reason = "internal error (traceback above); damping sent"
             except BaseException:
                 emergency_damping(ctrl)
                 raise
@@ -244,7 +263,7 @@ def run(
         summary["log"] = str(log)
     if json_out:
         print(json.dumps(summary), flush=True)
-    elif not quiet:
+    else:
         print_summary(console, summary)
     raise typer.Exit(summary["exit_code"])
 
@@ -254,12 +273,22 @@ def bench_loop(
     seconds: Annotated[float, typer.Option(help="Seconds under the policy.")] = 60.0,
     policy: Annotated[str | None, typer.Option(help="Policy (default: bundled eat / ppo-single, else stand).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    rt_priority: Annotated[
+        int,
+        typer.Option(
+            help="SCHED_FIFO priority of the control loop (0: normal; falls back to normal when not permitted)."
+        ),
+    ] = 50,
 ) -> None:
     """Control-loop timing against the twin (twin in a thread, memq://, never the network)."""
     from eat_deploy.control.bench import measure_loop
 
+    if seconds <= 0:
+        raise UserError("--seconds must be positive")
     pol = resolve_policy(policy, allow_stand_fallback=True)
-    result = measure_loop(seconds, pol)
+    result = measure_loop(seconds, pol, rt_priority=rt_priority)
+    if result.get("rt_priority_error"):  # not permitted: measured at normal priority
+        print(f"warning: {result['rt_priority_error']}", file=sys.stderr)
     if json_out:
         print(json.dumps(result), flush=True)
     else:

@@ -17,13 +17,14 @@ in its process, robot elsewhere) does not; the switch interval is lowered to 0.2
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
 
 import lcm
 
-from eat_deploy.control.controller import Controller, ControllerConfig, run_realtime
+from eat_deploy.control.controller import Controller, ControllerConfig, run_realtime, set_realtime_priority
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from sim_twin.embodiment import STOCK, Embodiment
 
@@ -43,8 +44,11 @@ class TwinThread(threading.Thread):
         self.stop = threading.Event()
         self.overruns = 0
         self.ticks = 0
+        self.rt_priority = 0
 
     def run(self) -> None:
+        if self.rt_priority > 0:  # a preempted GIL holder would stall the controller (priority inversion)
+            set_realtime_priority(self.rt_priority)
         t_next = time.monotonic()
         while not self.stop.is_set():
             self.server.advance(TWIN_TICK_S)
@@ -61,8 +65,13 @@ class TwinThread(threading.Thread):
                     t_next = time.monotonic()
 
 
-def measure_loop(seconds: float = 60.0, policy=None, embodiment: Embodiment | None = None) -> dict:
-    """Run the realtime controller against the twin thread for ``seconds`` under the policy."""
+def measure_loop(
+    seconds: float = 60.0, policy=None, embodiment: Embodiment | None = None, rt_priority: int = 0
+) -> dict:
+    """Run the realtime controller against the twin thread for ``seconds`` under the policy.
+
+    ``rt_priority`` > 0 puts the controller thread (only) on SCHED_FIFO, as ``run --rt-priority``.
+    """
     from eat_deploy.control.controller import StandPolicy
 
     policy = policy or StandPolicy()
@@ -75,7 +84,9 @@ def measure_loop(seconds: float = 60.0, policy=None, embodiment: Embodiment | No
     sys.setswitchinterval(0.0002)
     twin = TwinThread(lc_twin, e)
     ctrl = Controller(lc_ctrl, policy, e, ControllerConfig(seconds=seconds, auto_go=True), clock=time.monotonic)
+    twin.rt_priority = max(0, rt_priority - 1)
     twin.start()
+    problem = set_realtime_priority(rt_priority)
     t0 = time.monotonic()
     try:
         run_realtime(ctrl, keyboard=False)
@@ -83,6 +94,8 @@ def measure_loop(seconds: float = 60.0, policy=None, embodiment: Embodiment | No
         twin.stop.set()
         twin.join(timeout=2.0)
         sys.setswitchinterval(old_switch)
+        if rt_priority > 0 and problem is None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         ctrl.close()
     s = ctrl.summary()
     return {
@@ -93,9 +106,12 @@ def measure_loop(seconds: float = 60.0, policy=None, embodiment: Embodiment | No
         "deadline_misses": s["deadline_misses"],
         "skipped_periods": s["skipped_periods"],
         "jitter_p99_ms": s["jitter_p99_ms"],
+        "jitter_max_ms": s["jitter_max_ms"],
+        "wake_lateness_p99_ms": s["wake_lateness_p99_ms"],
         "period_jitter_p99_ms": s["period_jitter_p99_ms"],
         "state_to_command_p50_ms": s["state_to_command_p50_ms"],
         "state_to_command_p99_ms": s["state_to_command_p99_ms"],
+        "state_to_command_max_ms": s["state_to_command_max_ms"],
         "inference_p50_ms": s["inference_p50_ms"],
         "inference_p99_ms": s["inference_p99_ms"],
         "safety_events": s["safety_events"],
@@ -104,4 +120,6 @@ def measure_loop(seconds: float = 60.0, policy=None, embodiment: Embodiment | No
         "twin_ticks": twin.ticks,
         "wall_s": round(time.monotonic() - t0, 2),
         "transport": "memq (twin thread + bridge, same process)",
+        "rt_priority": rt_priority if problem is None else 0,
+        "rt_priority_error": problem,
     }

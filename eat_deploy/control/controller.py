@@ -29,6 +29,7 @@ a ``--lockstep`` twin) and :class:`InProcessLoop` (``eat-deploy demo`` and tests
 from __future__ import annotations
 
 import enum
+import gc
 import math
 import os
 import select
@@ -42,7 +43,7 @@ import numpy as np
 
 from eat_deploy.control import safety
 from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import COMMAND, StateStore
+from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS, StateStore
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
 from lcm_types.fast import encode_leg_control_command
 from sim_twin import robot
@@ -76,6 +77,7 @@ class ExitCode(enum.IntEnum):
     STALE = 4
     TILT = 5
     BAD_ACTION = 6
+    OVERRUN = 7
     INTERRUPTED = 130
 
 
@@ -84,6 +86,7 @@ _EVENT_EXIT = {
     SafetyEvent.TILT: ExitCode.TILT,
     SafetyEvent.NON_FINITE: ExitCode.BAD_ACTION,
     SafetyEvent.JOINT_POSITION_LIMIT: ExitCode.BAD_ACTION,
+    SafetyEvent.INFERENCE_OVERRUN: ExitCode.OVERRUN,
 }
 
 
@@ -121,6 +124,8 @@ class ControllerConfig:
     #: damping commands are sent for this long before exiting [s]
     damping_s: float = 0.2
     allow_extrapolation: bool = False
+    #: one policy call longer than this trips (None: unchecked; lock-step and in-process runs)
+    inference_limit_s: float | None = safety.INFERENCE_LIMIT_S
 
 
 @dataclass
@@ -152,6 +157,7 @@ class Stats:
     state_to_command_ms: list[float] = field(default_factory=list)
     lateness_ms: list[float] = field(default_factory=list)
     period_ms: list[float] = field(default_factory=list)
+    wake_ms: list[float] = field(default_factory=list)
     policy_wall: list[float] = field(default_factory=list)
 
 
@@ -162,7 +168,13 @@ def _pct(values: list[float], q: float) -> float | None:
 def policy_obs_dim(policy) -> int:
     """45, or 48 for a policy that also takes the velocity command block."""
     cfg = getattr(policy, "config", None) or {}
-    for value in (getattr(policy, "obs_dim", None), (cfg.get("obs") or {}).get("obs_dim"), cfg.get("obs_dim")):
+    candidates = (
+        getattr(policy, "obs_dim", None),
+        (cfg.get("obs") or {}).get("obs_dim"),
+        (cfg.get("architecture") or {}).get("obs_dim"),
+        cfg.get("obs_dim"),
+    )
+    for value in candidates:
         if value is not None:
             return int(value)
     return OBS_DIM
@@ -201,6 +213,9 @@ class Controller:
         self.events: list[EventRecord] = []
         self.stats = Stats()
         self.extrapolating = False
+        self.commands_sent = 0
+        self.twin_embodiment_mismatch: list[float] | None = None
+        self._shape_checked = False
         self.fell = False
         obs_dim = policy_obs_dim(policy)
         self._command = FORWARD_COMMAND if obs_dim == OBS_DIM + 3 else None
@@ -218,9 +233,23 @@ class Controller:
         self._q_des = robot.DEFAULT_POSE.copy()
         self._kp, self._kd = safety.policy_gains()
         self._p0: np.ndarray | None = None
+        self._distance_final: float | None = None
         self._last_tick_wall: float | None = None
         self._interrupt = False
         self._check_embodiment()
+        if not self.done:
+            self._warm_up()
+
+    def _warm_up(self, calls: int = 3) -> None:
+        """A few policy calls before anything is sent: lazy set-up (ONNX sessions, torch kernels) happens
+        now, not in the first 20 ms step, where it would trip the inference limit.  reset() at the go."""
+        obs_dim = OBS_DIM + (3 if self._command is not None else 0)
+        try:
+            self.policy.reset([self.embodiment])
+            for _ in range(calls):
+                self.policy.act(np.zeros((1, obs_dim), dtype=np.float32))
+        except Exception as exc:  # a policy that cannot even run on zeros: refuse before moving anything
+            self._refuse(f"policy {self.telemetry.policy!r} failed its warm-up call: {type(exc).__name__}: {exc}")
 
     # --- set-up -------------------------------------------------------------------------------------
     def _check_embodiment(self) -> None:
@@ -395,6 +424,9 @@ class Controller:
         inference_ms = (time.perf_counter() - t_inf) * 1e3
         self._last_obs = obs
         self.stats.inference_ms.append(inference_ms)
+        check = safety.check_inference_time(inference_ms / 1e3, self.config.inference_limit_s)
+        if not check.ok:
+            return self.trip(check, now, action=action)
         check = safety.check_action(action)
         if not check.ok:
             return self.trip(check, now, action=action, exit_code=ExitCode.BAD_ACTION)
@@ -441,6 +473,7 @@ class Controller:
     def _send_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
         data = encode_leg_control_command(_ZERO12, _ZERO12, q_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd)
         self.telemetry.publish(COMMAND, data)
+        self.commands_sent += 1
 
     def _send_damping(self, now: float, event: int = 0) -> None:
         kp, kd = safety.damping_gains()
@@ -490,8 +523,9 @@ class Controller:
         if self.exit_code is None:
             self.exit_code = code
             self.stop_reason = reason
-        if self.mode == Mode.POLICY or self._policy_t0 is not None:
+        if self._policy_t0 is not None:
             self._policy_t_last = self._policy_t_last if self._policy_t_last is not None else now
+            self._distance_final = self.distance()
         self._damp_t0 = now
         self.mode = Mode.DAMPING
         self._send_damping(now, int(event))
@@ -529,10 +563,23 @@ class Controller:
 
     def _update_fell(self) -> None:
         st = self.state.status
-        if st is not None and st.fell and self._policy_t0 is not None:
+        if st is None:
+            return
+        if st.fell and self._policy_t0 is not None:
             self.fell = True
+        if not self._shape_checked:  # a twin reports its shape: it must be the one given to the policy
+            self._shape_checked = True
+            if max(abs(a - b) for a, b in zip(st.embodiment, self.embodiment.to_list(), strict=True)) > 1e-3:
+                self.twin_embodiment_mismatch = list(st.embodiment)
+                self._log(
+                    f"warning: the twin simulates embodiment {tuple(round(v, 3) for v in st.embodiment)}, "
+                    f"the policy is told {self.embodiment}"
+                )
 
     def distance(self) -> float:
+        """Forward travel (state_estimator p x) under the policy; frozen when the policy phase ends."""
+        if self._distance_final is not None:
+            return self._distance_final
         if self._p0 is None or self.state.estimate is None:
             return 0.0
         return float(self.state.estimate.p[0] - self._p0[0])
@@ -566,16 +613,21 @@ class Controller:
             "deadline_misses": s.deadline_misses,
             "skipped_periods": s.skipped_periods,
             "jitter_p99_ms": _pct(jitter, 99),
+            "jitter_max_ms": round(max(jitter), 4) if jitter else None,
+            "wake_lateness_p99_ms": _pct(s.wake_ms, 99),
             "period_jitter_p99_ms": _pct(period_jitter, 99),
             "inference_p50_ms": _pct(s.inference_ms, 50),
             "inference_p99_ms": _pct(s.inference_ms, 99),
             "state_to_command_p50_ms": _pct(s.state_to_command_ms, 50),
             "state_to_command_p99_ms": _pct(s.state_to_command_ms, 99),
+            "state_to_command_max_ms": round(max(s.state_to_command_ms), 4) if s.state_to_command_ms else None,
             "clamped_steps": s.clamped_steps,
             "safety_events": [e.as_dict() for e in self.events],
             "malformed_packets": dict(self.state.malformed),
             "received": dict(self.state.received),
             "telemetry_messages": self.telemetry.sequence,
+            "commands_sent": self.commands_sent,
+            "twin_embodiment_mismatch": self.twin_embodiment_mismatch,
         }
 
 
@@ -584,6 +636,24 @@ class Controller:
 PHASE_TARGET_S = 0.0003
 PHASE_SLEW_S = 0.0001
 PHASE_GAIN = 0.5
+#: ``on_step`` (dashboard) runs only when at least this much time is left before the next step
+ON_STEP_SLACK_S = 0.010
+
+
+def set_realtime_priority(priority: int) -> str | None:
+    """SCHED_FIFO at ``priority`` (1-99) for this process; None on success, else why not.
+
+    On a loaded computer the 50 Hz wake-ups of a normal-priority process are delayed by
+    the scheduler by up to a few ms; a real-time priority removes that (needs root or
+    CAP_SYS_NICE / an rtprio limit).
+    """
+    if priority <= 0:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(int(priority), 99)))
+    except (OSError, AttributeError) as exc:
+        return f"cannot set SCHED_FIFO priority {priority}: {exc}"
+    return None
 
 
 def _drain(lc: lcm.LCM, fd: int, limit: int = 200) -> None:
@@ -605,10 +675,15 @@ def run_realtime(
     Waits in ``select`` on the LCM socket (and stdin for the operator's Enter when
     ``keyboard``), wakes exactly when the state would go stale (watchdog) and at each step.
     The step grid is phase-locked to the state stream: each step it moves by at most
-    ``PHASE_SLEW_S`` towards ``PHASE_TARGET_S`` after the newest ``leg_control_data``, which
-    keeps the state-to-command latency low without visible period jitter.
+    ``PHASE_SLEW_S`` (0.1 ms) towards ``PHASE_TARGET_S`` after the newest ``leg_control_data``,
+    which keeps the state-to-command latency low without visible period jitter.  (A sender
+    that publishes in bursts, like ``TwinServer.run(pacing="realtime")`` with 10 states every
+    20 ms, cannot be locked onto this way; the robot's steady 500 Hz stream can.)
     """
     lc, clock, period = ctrl.lc, ctrl.clock, ctrl.config.period
+    ctrl._log(f"waiting for state on {LEG_DATA} + {STATE_ESTIMATOR}")
+    gc.collect()
+    gc.freeze()  # everything allocated so far (torch, mujoco, the policy) is never scanned again
     fd = lc.fileno()
     stdin_fd = sys.stdin.fileno() if keyboard and _stdin_usable() else None
     next_t = clock()
@@ -637,12 +712,13 @@ def run_realtime(
         if stale_at is not None and now >= stale_at and next_t > now:
             ctrl.watchdog(now)
             continue
+        ctrl.stats.wake_ms.append((now - next_t) * 1e3)
         _drain(lc, fd)
         step_now = clock()
         ctrl.step(step_now, scheduled=next_t)
-        if on_step is not None:
-            on_step(ctrl)
         next_t += period
+        if on_step is not None and next_t - clock() > ON_STEP_SLACK_S:
+            on_step(ctrl)  # the dashboard: only with time to spare before the next step
         now = clock()
         if next_t <= now:  # overran: skip whole periods instead of bursting
             skipped = math.floor((now - next_t) / period) + 1
@@ -678,15 +754,17 @@ def run_lockstep(
             turns.append(st.physics_step)
 
     ctrl.state.on_status = on_status
+    ctrl._log(f"waiting for the lock-step twin's turn signal on {TWIN_STATUS}")
     first_timeout = ctrl.config.wait_timeout if first_timeout is None else first_timeout
     last_turn_wall = time.monotonic()
     started = False
     while not ctrl.done:
         limit = safety.LOCKSTEP_STALE_TIMEOUT_S if started else first_timeout
         remaining = last_turn_wall + limit - time.monotonic()
-        if ctrl._interrupt:
+        if ctrl._interrupt:  # Ctrl-C: damping on the wall clock, the twin need not answer
             ctrl.step(clock.next_tick())
             clock.advance()
+            time.sleep(ctrl.config.period)
             continue
         if remaining <= 0:
             if not started:

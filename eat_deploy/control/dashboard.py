@@ -10,7 +10,7 @@ import time
 
 from rich.console import Console
 from rich.live import Live
-from rich.table import Table
+from rich.text import Text
 
 from eat_deploy.control.controller import Controller, Mode
 
@@ -24,31 +24,30 @@ _MODE_STYLE = {
 }
 
 
-def render(ctrl: Controller) -> Table:
+def render(ctrl: Controller) -> Text:
+    """The dashboard as one block of text (cheap: a rich Table costs 5-10 ms per render)."""
     s = ctrl.summary()
     leg = ctrl.state.leg
     age = (ctrl.clock() - leg.received_at) * 1e3 if leg is not None else float("nan")
-    t = Table(
-        title=f"eat-deploy  policy {s['policy']}  embodiment {tuple(s['embodiment'])}", show_header=False, min_width=60
-    )
-    t.add_column("what", style="dim")
-    t.add_column("value")
-    t.add_row("mode", f"[{_MODE_STYLE[ctrl.mode]}]{ctrl.mode.name.lower()}[/]")
-    t.add_row("policy time", f"{s['seconds']:.1f} s" + (f" / {ctrl.config.seconds:g} s" if ctrl.config.seconds else ""))
-    t.add_row("distance / speed", f"{s['distance_m']:+.2f} m   {s['speed_mps']:+.2f} m/s")
-    t.add_row("loop", f"{s['loop_hz']:.1f} Hz   misses {s['deadline_misses']}   skipped {s['skipped_periods']}")
-    t.add_row("state age", f"{age:.1f} ms   seq {leg.sequence if leg else 0}")
-    inf = s["inference_p99_ms"]
-    lat = s["state_to_command_p99_ms"]
-    t.add_row("inference p99", "-" if inf is None else f"{inf:.2f} ms")
-    t.add_row("state->command p99", "-" if lat is None else f"{lat:.2f} ms")
+    inf, lat = s["inference_p99_ms"], s["state_to_command_p99_ms"]
     bad = sum(s["malformed_packets"].values())
-    t.add_row("malformed packets", f"[red]{bad}[/]" if bad else "0")
     events = s["safety_events"]
-    t.add_row("safety events", "[red]" + "; ".join(e["name"] for e in events) + "[/]" if events else "none")
+    rows = [
+        ("mode", f"[{_MODE_STYLE[ctrl.mode]}]{ctrl.mode.name.lower()}[/]"),
+        ("policy time", f"{s['seconds']:.1f} s" + (f" / {ctrl.config.seconds:g} s" if ctrl.config.seconds else "")),
+        ("distance / speed", f"{s['distance_m']:+.2f} m   {s['speed_mps']:+.2f} m/s"),
+        ("loop", f"{s['loop_hz']:.1f} Hz   misses {s['deadline_misses']}   skipped {s['skipped_periods']}"),
+        ("state age", f"{age:.1f} ms   seq {leg.sequence if leg else 0}"),
+        ("inference p99", "-" if inf is None else f"{inf:.2f} ms"),
+        ("state->command p99", "-" if lat is None else f"{lat:.2f} ms"),
+        ("malformed packets", f"[red]{bad}[/]" if bad else "0"),
+        ("safety events", "[red]" + "; ".join(e["name"] for e in events) + "[/]" if events else "none"),
+    ]
+    lines = [f"[bold]eat-deploy[/]  policy {s['policy']}  embodiment {tuple(s['embodiment'])}"]
+    lines += [f"  [dim]{k:<20}[/] {v}" for k, v in rows]
     if ctrl.mode == Mode.READY:
-        t.add_row("", "[bold]press Enter (or gamepad A/Start) to start the policy; Ctrl-C aborts[/]")
-    return t
+        lines.append("  [bold]press Enter (or gamepad A/Start) to start the policy; Ctrl-C aborts[/]")
+    return Text.from_markup("\n".join(lines))
 
 
 class Dashboard:

@@ -29,6 +29,9 @@ q_des joint limits     see JOINT_*     targets are clamped (not rejected) into t
 q_des step             0.4 rad/step    per 20 ms policy step (20 rad/s, half the 40 rad/s
                                        no-load joint speed); targets are rate-limited, not
                                        rejected
+inference time         50 ms           one policy call longer than the staleness limit
+                                       means the command is built from state the robot
+                                       has already left (wall-clock runs only)
 damping                kp 0, kd 1.0    damping-only stop (``edampCommand``-like): the
                                        robot sinks slowly; 1.0 N m s/rad is twice the policy
                                        kd, 10 N m at 10 rad/s, under the spine clamp
@@ -59,6 +62,7 @@ JOINT_LOWER = np.array([-1.0, -2.6, 0.2] * robot.NUM_LEGS)
 JOINT_UPPER = np.array([1.0, 2.6, 2.7] * robot.NUM_LEGS)
 MAX_TARGET_STEP_RAD = 0.4
 DAMPING_KD = 1.0
+INFERENCE_LIMIT_S = 0.050
 #: gains while standing up, holding the stand and running the policy (reference sheet 10.2)
 POLICY_KP = robot.POLICY_KP
 POLICY_KD = robot.POLICY_KD
@@ -119,6 +123,15 @@ def check_tilt(rpy: np.ndarray, limit: float = TILT_LIMIT_RAD) -> Check:
         return Check(SafetyEvent.NON_FINITE, f"orientation is not finite (roll {roll}, pitch {pitch})")
     if abs(roll) >= limit or abs(pitch) >= limit:
         return Check(SafetyEvent.TILT, f"tilted: roll {roll:+.2f} rad, pitch {pitch:+.2f} rad (limit {limit} rad)")
+    return OK
+
+
+def check_inference_time(seconds: float, limit: float | None = INFERENCE_LIMIT_S) -> Check:
+    """One policy call must finish within ``limit`` (None: not checked, e.g. lock-step runs)."""
+    if limit is not None and seconds > limit:
+        return Check(
+            SafetyEvent.INFERENCE_OVERRUN, f"policy inference took {seconds * 1e3:.1f} ms (limit {limit * 1e3:.0f} ms)"
+        )
     return OK
 
 

@@ -1,0 +1,312 @@
+"""``eat-deploy calibrate``: morphology records, joint zero offsets, twin identification.
+
+Exit codes (docs/calibration.md): 0 ok, 1 internal error, 2 usage error or unusable input
+(bad log, robot not still, offsets out of range, unknown part), 3 damaged log (the intact part
+was used), 130 Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eat_deploy.errors import UserError
+
+calibrate_app = typer.Typer(help="Calibration: morphology records, joint offsets, twin identification.",
+                            no_args_is_help=True)
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def _floats_or_none(text: str) -> float | None:
+    text = text.strip()
+    if not text:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise UserError(f"expected a length in metres, got {text!r}") from None
+
+
+@calibrate_app.command("morphology")
+def morphology(
+    spacers: Annotated[str | None, typer.Option(help="Torso spacers fitted, ids separated by commas, or 'none'.")]
+    = None,
+    front_tube: Annotated[str | None, typer.Option(help="Front tibia tube id (parts catalogue).")] = None,
+    hind_tube: Annotated[str | None, typer.Option(help="Hind tibia tube id (parts catalogue).")] = None,
+    hip_to_hip: Annotated[float | None, typer.Option(help="Measured front-to-hind abad pivot distance [m].")] = None,
+    torso: Annotated[float | None, typer.Option(help="Torso value (paper scale) if hip-to-hip was not measured.")]
+    = None,
+    front_tibia: Annotated[float | None, typer.Option(help="Measured front tube length, knee axis to foot centre "
+                                                      "[m].")] = None,
+    hind_tibia: Annotated[float | None, typer.Option(help="Measured hind tube length [m].")] = None,
+    operator: Annotated[str | None, typer.Option(help="Who measured.")] = None,
+    notes: Annotated[str, typer.Option(help="Free text kept in the record.")] = "",
+    catalogue: Annotated[Path | None, typer.Option(help="Parts catalogue (default calibration/data/"
+                                                   "parts_catalogue.json).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Record file (default calibration/data/morphology/"
+                                             "morphology-DATE.json).")] = None,
+    no_input: Annotated[bool, typer.Option(help="Never prompt: missing values are an error.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the record as JSON.")] = False,
+) -> None:
+    """Record what is installed (parts, measured lengths) and the embodiment it gives."""
+    from calibration.morphology import build_record, load_catalogue_or_none, write_record
+
+    console = _console()
+    try:
+        cat = load_catalogue_or_none(catalogue)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    ask = not no_input
+    if cat is None and not json_out:
+        console.print("no parts catalogue: enter the measured lengths directly")
+    spacer_ids = None
+    if cat is not None:
+        if spacers is None and ask and hip_to_hip is None and torso is None:
+            have = ", ".join(f"{s.id} ({s.thickness_m * 100:g} cm, {s.count} pieces)" for s in cat.spacers)
+            spacers = typer.prompt(f"torso spacers fitted [{have}], ids separated by commas or 'none'",
+                                   default="none")
+        if spacers is not None:
+            spacer_ids = [] if spacers.strip().lower() in ("", "none", "-") else \
+                [s.strip() for s in spacers.split(",") if s.strip()]
+        if hip_to_hip is None and torso is None and ask:
+            hip_to_hip = _floats_or_none(typer.prompt("measured hip-to-hip distance [m] (Enter: from the spacer "
+                                                      "stack)", default="", show_default=False))
+        tubes = ", ".join(t.id for t in cat.tubes)
+        if front_tube is None and ask:
+            front_tube = typer.prompt(f"front tibia tube [{tubes}]")
+        if hind_tube is None and ask:
+            hind_tube = typer.prompt(f"hind tibia tube [{tubes}]", default=front_tube)
+        for side in ("front", "hind"):
+            tube_id = front_tube if side == "front" else hind_tube
+            if (front_tibia if side == "front" else hind_tibia) is None and ask and tube_id:
+                try:
+                    listed = cat.tube(tube_id).measured_m
+                except ValueError as exc:
+                    raise UserError(str(exc)) from None
+                value = _floats_or_none(typer.prompt(f"measured {side} tube length [m] (Enter: {listed:g} from the "
+                                                     "catalogue)", default="", show_default=False))
+                if side == "front":
+                    front_tibia = value
+                else:
+                    hind_tibia = value
+    else:
+        if hip_to_hip is None and torso is None and ask:
+            hip_to_hip = float(typer.prompt("measured hip-to-hip distance [m]", default="0.38"))
+        if front_tibia is None and ask:
+            front_tibia = float(typer.prompt("measured front tibia, knee axis to foot centre [m]", default="0.195"))
+        if hind_tibia is None and ask:
+            hind_tibia = float(typer.prompt("measured hind tibia [m]", default=str(front_tibia)))
+    if operator is None:
+        operator = typer.prompt("operator", default=os.environ.get("USER", "")) if ask else \
+            os.environ.get("USER", "")
+    try:
+        record = build_record(catalogue=cat, spacers=spacer_ids, front_tube=front_tube, hind_tube=hind_tube,
+                              hip_to_hip_m=hip_to_hip, torso=torso, front_tibia_m=front_tibia,
+                              hind_tibia_m=hind_tibia, operator=operator, notes=notes)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    path = write_record(record, out)
+    record["path"] = str(path)
+    if json_out:
+        print(json.dumps(record))
+        return
+    for w in record["warnings"]:
+        console.print(f"[yellow]warning:[/] {w}")
+    e = record["embodiment"]
+    console.print(f"embodiment T,F,H = {e[0]:g},{e[1]:g},{e[2]:g} m  ->  {path}")
+    console.print(f"use it with: eat-deploy run --morphology {path}")
+
+
+@calibrate_app.command("joints")
+def joints(
+    log: Annotated[Path, typer.Argument(help="LCM log with the robot held in the calibration pose.")],
+    pose: Annotated[str, typer.Option(help="fold (lying, legs folded: 0, -1.4, 2.7) or straight (hanging, "
+                                      "legs straight down: 0, 0, 0).")] = "fold",
+    window: Annotated[float, typer.Option(help="Average over the stillest stretch of this many seconds.")] = 1.0,
+    out: Annotated[Path | None, typer.Option(help="Offsets file (default calibration/data/joint_offsets.json).")]
+    = None,
+    operator: Annotated[str, typer.Option(help="Who calibrated.")] = "",
+    json_out: Annotated[bool, typer.Option("--json", help="Print the offsets file as JSON.")] = False,
+) -> None:
+    """Joint zero offsets from a log of the robot in its calibration pose."""
+    from calibration.joints import DEFAULT_PATH, OffsetError, describe, measure_offsets, write_offsets
+    from eat_deploy.replay.reader import NotALogError, scan_log
+
+    console = _console()
+    if not log.exists():
+        raise UserError(f"no such log: {log}")
+    try:
+        scan = scan_log(log)
+    except NotALogError as exc:
+        raise UserError(str(exc)) from None
+    if scan.damaged:
+        console.print(f"[yellow]log damaged at byte {scan.damage_offset}: using the {len(scan.events)} readable "
+                      "events[/]")
+    try:
+        res = measure_offsets(scan.events, pose, window)
+    except OffsetError as exc:
+        raise UserError(str(exc)) from None
+    path = write_offsets(out or DEFAULT_PATH, res, log=str(log), operator=operator or os.environ.get("USER", ""))
+    if json_out:
+        print(Path(path).read_text().strip())
+    else:
+        console.print(describe(res["offsets"]))
+        if res["warn"]:
+            console.print("[yellow]warning:[/] an offset above 0.15 rad: check the pose before trusting it")
+        console.print(f"{res['samples']} samples in {res['window_s'][0]:.2f}-{res['window_s'][1]:.2f} s, max std "
+                      f"{max(res['std_rad']):.2g} rad -> {path}")
+    if scan.damaged:
+        raise typer.Exit(3)
+
+
+def _embodiment(embodiment: str | None, morphology: Path | None):
+    from sim_twin.embodiment import STOCK, Embodiment, EmbodimentError
+
+    if embodiment and morphology:
+        raise UserError("give either --embodiment or --morphology, not both")
+    if morphology is not None:
+        from eat_deploy.control.morphology import load_morphology
+
+        return load_morphology(morphology)[0]
+    if embodiment:
+        try:
+            return Embodiment.parse(embodiment)
+        except EmbodimentError as exc:
+            raise UserError(str(exc)) from None
+    return STOCK
+
+
+@calibrate_app.command("twin")
+def twin(
+    logs: Annotated[list[Path], typer.Argument(help="LCM logs with commands (spi_debug_cmd) and joint state.")],
+    out: Annotated[Path, typer.Option(help="Twin parameter file to write (eat-deploy twin --params).")]
+    = Path("calibration/data/twin_params.json"),
+    base: Annotated[str, typer.Option(help="fixed: robot on a stand, feet clear (the documented procedure); free: "
+                                      "on the ground.")] = "fixed",
+    fit: Annotated[str, typer.Option(help="Parameters to fit, comma separated.")]
+    = "latency,gain,damping,friction,torque_limit",
+    params: Annotated[Path | None, typer.Option(help="Start values (a twin parameter file).")] = None,
+    embodiment: Annotated[str | None, typer.Option(help="T,F,H of the robot (default stock).")] = None,
+    morphology: Annotated[Path | None, typer.Option(help="Morphology record of the robot.")] = None,
+    segment: Annotated[float, typer.Option(help="Segment length [s]; each starts from the logged state.")] = 0.25,
+    max_seconds: Annotated[float, typer.Option(help="Use at most this much of each log [s] (0: all).")] = 4.0,
+    max_nfev: Annotated[int, typer.Option(help="Least-squares iterations per stage.")] = 8,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Fit latency, damping, friction, gain scale per joint and torque limit to logged joint trajectories."""
+    from calibration.twin_id import TwinParams, identify, write_params
+    from eat_deploy.replay.reader import NotALogError
+    from eat_deploy.replay.twin_compare import NoTrajectory
+
+    console = _console()
+    if base not in ("fixed", "free"):
+        raise UserError("--base must be fixed or free")
+    for p in logs:
+        if not p.exists():
+            raise UserError(f"no such log: {p}")
+    names = tuple(s.strip() for s in fit.split(",") if s.strip())
+    e = _embodiment(embodiment, morphology)
+    start = TwinParams.from_file(params) if params is not None else None
+    try:
+        res = identify(list(logs), embodiment=e, base=base, fit=names, start=start, segment_s=segment,
+                       max_seconds=max_seconds or None, max_nfev=max_nfev,
+                       progress=None if json_out else (lambda m: console.print(m)))
+    except (NoTrajectory, NotALogError) as exc:
+        raise UserError(str(exc)) from None
+    write_params(out, res)
+    summary = {"params_file": str(out), "params": res["params"].as_dict(), "start": res["start"].as_dict(),
+               "error_before": res["error_before"], "error_after": res["error_after"],
+               **{k: res[k] for k in ("not_identified", "fitted", "base", "segments", "evaluations", "wall_s")}}
+    if json_out:
+        print(json.dumps(summary))
+        return
+    p = summary["params"]
+    console.print(f"joint-angle error rms {res['error_before']['rms_rad']:.5f} rad -> "
+                  f"{res['error_after']['rms_rad']:.6f} rad (max {res['error_before']['max_rad']:.4f} -> "
+                  f"{res['error_after']['max_rad']:.5f})")
+    console.print(f"latency {p['latency_s'] * 1e3:.0f} ms; gain scale per joint {p['gain_scale']}")
+    console.print(f"damping (abad, hip, knee) {p['damping']} N m s/rad; friction {p['friction']} N m; torque "
+                  f"limit {p['torque_limit']} N m")
+    if res["not_identified"]:
+        console.print(f"[yellow]not excited by the log, kept at the start value:[/] {', '.join(res['not_identified'])}")
+    console.print(f"{res['evaluations']} twin runs in {res['wall_s']:.1f} s -> {out}  (eat-deploy twin --params {out})")
+
+
+@calibrate_app.command("excite")
+def excite(
+    log: Annotated[Path, typer.Option(help="LCM log to write.")],
+    simulate: Annotated[bool, typer.Option(help="Run the excitation on the twin in-process (no LCM) instead of a "
+                                           "robot.")] = False,
+    twin_params: Annotated[Path | None, typer.Option(help="--simulate: twin parameter file.")] = None,
+    base: Annotated[str, typer.Option(help="--simulate: fixed (on a stand) or free.")] = "fixed",
+    lcm_url: Annotated[str | None, typer.Option(help="Robot/twin LCM URL (default $LCM_DEFAULT_URL).")] = None,
+    on_stand: Annotated[bool, typer.Option("--on-stand", help="Confirm the robot hangs on its stand, feet clear "
+                                           "(needed on LCM).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the random steps.")] = 0,
+) -> None:
+    """Send the identification excitation (3.25 s of steps, free swing, damping) and log the response."""
+    from calibration.twin_id import excitation, simulate_log
+
+    console = _console()
+    cmds = excitation(seed)
+    if simulate:
+        from eat_deploy.replay.twin_compare import make_twin
+        from sim_twin.twin_params import load_twin_params
+
+        kwargs = load_twin_params(twin_params) if twin_params else {}
+        n = simulate_log(log, make_twin(kwargs, None, base), cmds, settle_s=0.5)
+        console.print(f"simulated excitation: {n} events -> {log}")
+        return
+    if not on_stand:
+        raise UserError("the excitation swings the legs hard and lets them drop: hang the robot on its stand "
+                        "with the feet clear of the ground, then pass --on-stand")
+    _excite_live(console, cmds, log, lcm_url)
+
+
+def _excite_live(console, cmds, log: Path, lcm_url: str | None) -> None:
+    import time
+
+    import numpy as np
+
+    from eat_deploy.commands.run import open_lcm
+    from eat_deploy.control import safety
+    from eat_deploy.control.telemetry import LcmRecorder
+    from lcm_types.fast import encode_leg_control_command
+
+    lc, url = open_lcm(lcm_url)
+    zero = np.zeros(12)
+    rec = LcmRecorder(log, lc, own_channels=("spi_debug_cmd",))
+
+    def send(q, kp, kd):
+        data = encode_leg_control_command(zero, zero, q, zero, zero, zero, zero, zero, kp, kd)
+        lc.publish("spi_debug_cmd", data)
+        rec.write("spi_debug_cmd", data)
+
+    console.print(f"excitation on {url or 'the default LCM URL'}: {cmds[-1][0] + 0.02:.2f} s")
+    t0 = time.monotonic()
+    try:
+        for t, q, kp, kd in cmds:
+            while (wait := t0 + t - time.monotonic()) > 0:
+                lc.handle_timeout(max(1, int(wait * 1000)))
+            send(q, kp, kd)
+    finally:
+        kp, kd = safety.damping_gains()
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            send(cmds[0][1], kp, kd)
+            lc.handle_timeout(20)
+        rec.close()
+    console.print(f"done; log {log}")
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.add_typer(calibrate_app, name="calibrate")

@@ -1,0 +1,140 @@
+"""``eat-deploy train | eval | report`` and ``eat-deploy bench policy``: the EAT learning pipeline."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+from eat_deploy.errors import UserError
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    if n:
+        torch.set_num_threads(n)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    @app.command("train")
+    def train_cmd(
+        model: str = typer.Option("eat", help="eat | transformer | eabc"),
+        data: Path = typer.Option(..., "--data", help="expert dataset (.h5, from eat-deploy collect)"),
+        out: Path = typer.Option(..., "--out", help="checkpoint folder (config.json + model.safetensors)"),
+        horizon: int = typer.Option(20, help="H: timesteps of context (sequence models)"),
+        mode: str = typer.Option("banded", help="banded (exact rolling cache) | windowed (re-encode last H)"),
+        context: int = typer.Option(0, help="steps per training window (0: H windowed, 2H banded)"),
+        steps: int = typer.Option(3000, help="gradient steps"),
+        minutes: float = typer.Option(0.0, help="wall-clock budget; stops and saves when reached (0: none)"),
+        batch_size: int = typer.Option(64, help="windows per step and rank (EABC: x32 single steps)"),
+        lr: float = typer.Option(3e-4),
+        warmup: int = typer.Option(200),
+        d_model: int = typer.Option(128, "--width", help="embedding width"),
+        layers: int = typer.Option(3),
+        heads: int = typer.Option(1),
+        dropout: float = typer.Option(0.0),
+        hidden: str = typer.Option("512,512,256", help="EABC hidden layers"),
+        shapes: str = typer.Option("", help="train only on these shapes of the dataset (ld8, 'T,F,H;...')"),
+        max_trajectories: int = typer.Option(0, help="use at most this many trajectories per shape"),
+        seed: int = typer.Option(0),
+        save_every: int = typer.Option(250),
+        threads: int = typer.Option(0, help="torch threads per process (0: torch default)"),
+        device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda"),
+        resume: bool = typer.Option(False, help="continue from the checkpoint in --out"),
+        overwrite: bool = typer.Option(False, help="start over even if --out holds a checkpoint"),
+        as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+    ) -> None:
+        """Train EAT, the vanilla Transformer or EABC on an expert dataset (torchrun for DDP)."""
+        from eat_deploy.learning.train import TrainConfig, train
+
+        if (out / "train_state.json").exists() and not (resume or overwrite):
+            raise UserError(f"{out} already holds a training run: pass --resume to continue or --overwrite")
+        if overwrite and out.exists():
+            for f in ("config.json", "model.safetensors", "model.onnx", "train_state.json",
+                      "train_state.safetensors", "log.jsonl"):
+                (out / f).unlink(missing_ok=True)
+        try:
+            hid = [int(x) for x in hidden.split(",") if x.strip()]
+        except ValueError:
+            raise UserError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+        cfg = TrainConfig(model=model, horizon=horizon, mode=mode, context=context, d_model=d_model, n_layer=layers,
+                          n_head=heads, dropout=dropout, hidden=hid, batch_size=batch_size, steps=steps,
+                          minutes=minutes, lr=lr, warmup=warmup, seed=seed, shapes=shapes,
+                          max_trajectories=max_trajectories, save_every=save_every, threads=threads,
+                          device=device)
+        try:
+            from eat_deploy.policy.gpt import GPTConfig
+
+            if model != "eabc":
+                GPTConfig(horizon=horizon, mode=mode, d_model=d_model, n_layer=layers, n_head=heads)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        res = train(cfg, data, out, resume=resume, progress=sys.stderr.isatty(),
+                    log=lambda m: print(m, file=sys.stderr, flush=True))
+        if res["rank"] == 0:
+            print(json.dumps(res) if as_json else f"saved {res['out']} after {res['steps']} steps "
+                  f"({res['wall_s']} s), loss {res['first_loss']:.4f} -> {res['final_loss']:.4f}")
+
+    @app.command("eval")
+    def eval_cmd(
+        policy: list[str] = typer.Option(..., "--policy", help="bundled name or checkpoint path (repeatable)"),
+        grid: str = typer.Option("paper80", help="paper80 | paper27 | ld8 | 'T,F,H;T,F,H'"),
+        trials: int = typer.Option(3),
+        agents: int = typer.Option(4, help="robots per cell and trial"),
+        noisy: bool = typer.Option(False, help="double the friction / mass / push randomisation"),
+        seconds: float = typer.Option(20.0, help="episode length (1000 steps at 50 Hz)"),
+        seed: int = typer.Option(0),
+        threads: int = typer.Option(2, help="physics and torch threads"),
+        as_json: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
+        out: Path = typer.Option(None, "--out", help="folder for eval.json and heatmap.png"),
+    ) -> None:
+        """Batched rollouts of policies over an embodiment grid: per-cell returns, heatmap, best per cell."""
+        from eat_deploy.learning.evaluate import evaluate, write_outputs
+
+        _threads(threads)
+        res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
+                       nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr))
+        if out is not None:
+            res["outputs"] = write_outputs(res, out)
+        if as_json:
+            print(json.dumps(res))
+        else:
+            for name, p in res["policies"].items():
+                print(f"{name:14s} {p['mean']:7.2f} ± {p['std']:5.2f}  cells>10 {p['cells_above_10']:3d}/"
+                      f"{len(res['shapes'])}  best {p.get('best_cells', 0):3d}  dist {p['distance_m']:5.2f} m  "
+                      f"falls {p['fall_rate']:.2f}")
+
+    @app.command("report")
+    def report_cmd(
+        runs: Path = typer.Option(Path("runs/train"), help="folder of training runs (one checkpoint per folder)"),
+        out: Path = typer.Option(Path("docs/results.md"), help="results page to write"),
+        grid: str = typer.Option("paper80"),
+        trials: int = typer.Option(3),
+        agents: int = typer.Option(2),
+        seconds: float = typer.Option(20.0),
+        threads: int = typer.Option(2),
+        only: str = typer.Option("", help="comma-separated method names to (re-)evaluate; others from cache"),
+    ) -> None:
+        """Evaluate every method and ablation clean and noisy; write docs/results.md with heatmaps."""
+        from eat_deploy.learning.report import report
+
+        _threads(threads)
+        res = report(runs, out, grid=grid, trials=trials, agents=agents, seconds=seconds, nthread=threads,
+                     only=[s for s in only.split(",") if s], log=lambda m: print(m, file=sys.stderr, flush=True))
+        print(json.dumps({"out": str(out), "methods": list(res["methods"]), "wall_s": res["wall_s"]}))
+
+    @bench_app.command("policy")
+    def bench_policy_cmd(
+        policy: str = typer.Option("eat", help="bundled name or checkpoint path (a banded EAT)"),
+        steps: int = typer.Option(1000, help="timed control steps"),
+        horizon: int = typer.Option(20, help="H of the untrained stand-in when the policy is missing"),
+        as_json: bool = typer.Option(False, "--json"),
+    ) -> None:
+        """One robot, one thread: ONNX Runtime cached step vs eager re-encoding of the window."""
+        from eat_deploy.learning.bench import bench_policy
+
+        res = bench_policy(policy, steps=steps, horizon=horizon)
+        print(json.dumps(res) if as_json else "\n".join(f"{k}: {v}" for k, v in res.items()))

@@ -1,0 +1,218 @@
+"""``eat-deploy replay LOG``: summarise, republish, re-check the policy, plot, export, drive the twin.
+
+Exit codes (docs/replay.md), the first that applies:
+
+* 2: usage error (no such file, bad option or regex)
+* 4: ``--check-policy`` difference above ``--tolerance``
+* 5: nothing to compare (``--check-policy`` without policy telemetry, ``--twin`` without commands
+  or joint state)
+* 3: the log is damaged (the intact part was processed; where the damage is, is printed)
+* 1: internal error (reported in one line; ``--debug`` shows the traceback)
+* 0: otherwise
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eat_deploy.errors import UserError
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAMAGED, EXIT_POLICY_DIFF, EXIT_NOTHING = 0, 1, 2, 3, 4, 5
+
+
+def replay(
+    log: Annotated[Path, typer.Argument(help="LCM log (eat-deploy run --log, eat-deploy twin --record, lcm-logger).")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object (summary plus results).")] = False,
+    republish: Annotated[bool, typer.Option(help="Publish the log's messages on --lcm-url (as lcm-logplayer).")] = False,
+    lcm_url: Annotated[str | None, typer.Option(help="LCM URL for --republish; default $LCM_DEFAULT_URL.")] = None,
+    speed: Annotated[float, typer.Option(help="Republish speed factor; <= 0: as fast as possible.")] = 1.0,
+    channel: Annotated[str | None, typer.Option(help="Republish only channels fully matching this regex.")] = None,
+    start: Annotated[float, typer.Option(help="Republish from this many seconds after the log's first event.")] = 0.0,
+    loop: Annotated[bool, typer.Option(help="Republish in a loop until Ctrl-C (or --loops N times).")] = False,
+    loops: Annotated[int, typer.Option(help="With --loop: play this many times (0: forever).")] = 0,
+    check_policy: Annotated[bool, typer.Option(help="Re-run the logged policy on the logged observations and "
+                                               "diff against the logged commands.")] = False,
+    policy: Annotated[str | None, typer.Option(help="Policy for --check-policy (name or checkpoint folder); "
+                                         "default: the name in the telemetry.")] = None,
+    tolerance: Annotated[float, typer.Option(help="--check-policy: largest accepted |q_des| difference [rad].")] = 1e-4,
+    plot: Annotated[Path | None, typer.Option(help="Write PNG plots into this folder.")] = None,
+    export_mcap: Annotated[Path | None, typer.Option(help="Write an MCAP file (JSON messages, JSON schemas).")] = None,
+    export_csv: Annotated[Path | None, typer.Option(help="Write one CSV per channel into this folder.")] = None,
+    twin: Annotated[bool, typer.Option("--twin", help="Drive the twin with the logged commands; error per joint "
+                                       "against the logged joint state.")] = False,
+    twin_params: Annotated[Path | None, typer.Option(help="--twin: twin parameter file (calibrate twin).")] = None,
+    embodiment: Annotated[str | None, typer.Option(help="--twin: T,F,H of the robot (default: the telemetry's, "
+                                             "else stock).")] = None,
+    base: Annotated[str, typer.Option(help="--twin: free (robot on the ground) or fixed (on a stand).")] = "free",
+    segment: Annotated[float, typer.Option(help="--twin: segment length [s]; each starts from the logged state.")]
+    = 0.5,
+    debug: Annotated[bool, typer.Option(help="Show tracebacks of internal errors.")] = False,
+) -> None:
+    """Read an LCM log: summary, damage report, and optionally republish / check / plot / export / twin."""
+    import sys
+
+    from rich.console import Console
+
+    console = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 160)
+    try:
+        code = _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop, loops, check_policy,
+                       policy, tolerance, plot, export_mcap, export_csv, twin, twin_params, embodiment, base, segment)
+    except (UserError, typer.Exit, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - one line, never a traceback (unless --debug)
+        if debug:
+            raise
+        console.print(f"[bold red]error:[/] internal error: {type(exc).__name__}: {exc} (--debug for details)")
+        raise typer.Exit(EXIT_ERROR) from None
+    raise typer.Exit(code)
+
+
+def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop, loops, check_policy, policy,
+            tolerance, plot, export_mcap, export_csv, twin, twin_params, embodiment, base, segment) -> int:
+    from eat_deploy.replay.reader import NotALogError, scan_log
+    from eat_deploy.replay.summary import print_summary, summarise
+
+    if channel is not None:
+        try:
+            re.compile(channel)
+        except re.error as exc:
+            raise UserError(f"--channel {channel!r} is not a valid regex: {exc}") from None
+    if base not in ("free", "fixed"):
+        raise UserError("--base must be free or fixed")
+    if not log.exists():
+        raise UserError(f"no such log: {log}")
+    try:
+        scan = scan_log(log)
+    except NotALogError as exc:
+        raise UserError(str(exc)) from None
+    out = summarise(scan)
+    events = scan.events
+    if not json_out:
+        print_summary(console, out)
+    code = EXIT_DAMAGED if scan.damaged else EXIT_OK
+    if scan.damaged and not json_out:
+        console.print(f"[yellow]continuing with the {len(events)} readable events[/]")
+
+    if export_mcap is not None:
+        from eat_deploy.replay.export import export_mcap as do_mcap
+
+        res = do_mcap(events, export_mcap)
+        out["mcap"] = res
+        if not json_out:
+            console.print(f"mcap: {res['messages']} messages on {len(res['channels'])} topics -> {export_mcap}"
+                          + (f" ({res['raw']} undecodable, exported raw)" if res["raw"] else ""))
+    if export_csv is not None:
+        from eat_deploy.replay.export import export_csv as do_csv
+
+        res = do_csv(events, export_csv)
+        out["csv"] = res
+        if not json_out:
+            console.print(f"csv: {len(res['files'])} files, {sum(res['rows'].values())} rows -> {export_csv}"
+                          + (f"; skipped (unknown type): {res['skipped']}" if res["skipped"] else ""))
+    if plot is not None:
+        from eat_deploy.replay.plots import make_plots
+
+        files = make_plots(events, plot)
+        out["plots"] = files
+        if not json_out:
+            console.print(f"plots: {len(files)} PNG files -> {plot}")
+
+    if check_policy:
+        from eat_deploy.replay.check_policy import NothingToCompare
+        from eat_deploy.replay.check_policy import check_policy as do_check
+
+        try:
+            res = do_check(events, policy, tolerance)
+        except NothingToCompare as exc:
+            out["check_policy_error"] = str(exc)
+            console.print(f"[bold red]check-policy:[/] {exc}")
+            code = EXIT_NOTHING
+        else:
+            out.update(res)
+            if not json_out:
+                status = "[green]ok[/]" if res["passed"] else "[bold red]DIFFERS[/]"
+                console.print(f"check-policy {status}: policy {res['policy']!r}, {res['commands_compared']} commands "
+                              f"in {res['episodes']} episode(s), max |dq_des| {res['max_abs_diff']:.3g} rad, mean "
+                              f"{res['mean_abs_diff']:.3g} rad (tolerance {tolerance:g})")
+                console.print("per joint max: " + " ".join(f"{v:.2g}" for v in res["per_joint_max"]))
+            if not res["passed"]:
+                code = EXIT_POLICY_DIFF
+
+    if twin:
+        from eat_deploy.replay.twin_compare import NoTrajectory, compare
+
+        kwargs = {}
+        if twin_params is not None:
+            from sim_twin.twin_params import load_twin_params
+
+            kwargs = load_twin_params(twin_params)
+        e = _embodiment(embodiment, events)
+        try:
+            res = compare(events, kwargs, e, base=base, segment_s=segment)
+        except NoTrajectory as exc:
+            out["twin_error"] = str(exc)
+            console.print(f"[bold red]twin:[/] {exc}")
+            if code != EXIT_POLICY_DIFF:
+                code = EXIT_NOTHING
+        else:
+            out["twin"] = res
+            if not json_out:
+                console.print(f"twin ({base} base, {res['segments']} segments of {segment:g} s, embodiment {e}): "
+                              f"joint angle error rms {res['rms_rad']:.4g} rad, max {res['max_rad']:.4g} rad")
+                for name, rms, mx in zip(res["joint_names"], res["per_joint_rms_rad"], res["per_joint_max_rad"],
+                                         strict=True):
+                    console.print(f"  {name:8s} rms {rms:.4g}  max {mx:.4g} rad")
+
+    if republish:
+        from eat_deploy.commands.run import open_lcm
+        from eat_deploy.replay.republish import republish as do_republish
+
+        lc, url = open_lcm(lcm_url)
+        n_loops = (loops if loops > 0 else 0) if loop else 1
+        if not json_out:
+            console.print(f"republishing on {url or 'the default LCM URL'} at speed {speed:g}"
+                          + (f", channels {channel!r}" if channel else "") + (f", from {start:g} s" if start else "")
+                          + (", looping (Ctrl-C stops)" if loop and n_loops == 0 else ""))
+        res = do_republish(events, lc, speed=speed, channel_regex=channel, start_s=start, loops=n_loops)
+        out["republish"] = res
+        if not json_out:
+            console.print(f"republished {res['published']} messages ({res['loops']} pass(es))")
+
+    out["exit_code"] = code
+    if json_out:
+        print(json.dumps(out, default=_json_default), flush=True)
+    return code
+
+
+def _embodiment(text: str | None, events):
+    from eat_deploy.replay.check_policy import extract_steps
+    from sim_twin.embodiment import STOCK, Embodiment, EmbodimentError
+
+    try:
+        if text:
+            return Embodiment.parse(text)
+        steps, _ = extract_steps(events)
+        if steps:
+            return Embodiment.from_sequence(steps[0].embodiment)
+    except EmbodimentError as exc:
+        raise UserError(str(exc)) from None
+    return STOCK
+
+
+def _json_default(v):
+    import numpy as np
+
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return str(v)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.command("replay")(replay)

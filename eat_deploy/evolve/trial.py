@@ -1,0 +1,171 @@
+"""One evolution trial in the twin: walk forward off a step, score the distance past the edge.
+
+Definition (docs/evolution.md, after the EAT paper's protocol):
+
+* terrain ``Terrain("step", step_height, step_distance=start_before_edge_m)``: the robot starts
+  standing in the default pose with its trunk centre at x = 0, the edge ``start_before_edge_m``
+  (0.5 m) ahead; beyond the edge the ground is ``step_height`` (0.10 m) lower;
+* the fixed policy gets the trial's embodiment (``policy.reset([e])``) and walks from the first
+  control step at 50 Hz with the fixed forward command, PD kp 20 / kd 0.5 on the twin's
+  actuation law (the same observation builder and action map as training and the robot);
+* it ends at a fall (``Twin.fallen``: trunk on the ground or tilt > 1 rad), at the cap, or
+  after ``max_seconds``;
+* score = furthest forward trunk position past the edge before the fall, clipped to
+  [0, ``cap_m``] (1.5 m); reaching the cap is "walked through".
+
+With ``repeats`` K > 1 the trial is K episodes whose start distances are spread over
+``start_spread_m`` (one stride: the edge meets the gait at K phases); the score is their
+mean, and "walked through" means every episode reached the cap.  One deterministic episode
+is very sensitive to where in the gait cycle the edge comes (docs/evolution.md).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim_twin.embodiment import Embodiment
+
+CAP_M = 1.5
+POLICY_DT = 0.02
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    step_height: float = 0.10
+    start_before_edge_m: float = 0.5
+    cap_m: float = CAP_M
+    max_seconds: float = 12.0
+    seed: int = 0
+    repeats: int = 1
+    start_spread_m: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not 1 <= int(self.repeats) <= 50:
+            raise ValueError(f"repeats must be in 1..50, got {self.repeats}")
+        if self.max_seconds <= 0:
+            raise ValueError(f"max_seconds must be positive, got {self.max_seconds}")
+
+    def starts(self) -> list[float]:
+        """Start distances of the episodes [m]."""
+        k = int(self.repeats)
+        return [round(self.start_before_edge_m + self.start_spread_m * j / k, 6) for j in range(k)]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrialOutcome:
+    status: str  # "done" or "failed"
+    result_m: float | None
+    walked_through: bool = False
+    fell: bool = False
+    reason: str | None = None
+    seconds: float = 0.0
+    max_x_m: float = 0.0
+    episodes: list | None = None  # per-episode results when repeats > 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def policy_obs_dim(policy) -> int:
+    from sim_twin.policy_io import OBS_DIM
+
+    dim = getattr(policy, "obs_dim", None) or getattr(policy, "config", {}).get("obs_dim")
+    return int(dim) if dim else OBS_DIM
+
+
+def run_twin_trial(policy, embodiment: Embodiment, spec: TrialSpec = TrialSpec()) -> TrialOutcome:
+    """Run one trial in-process (Twin + policy_io); deterministic for a given spec and policy."""
+    if int(spec.repeats) == 1:
+        return run_episode(policy, embodiment, spec, spec.start_before_edge_m)
+    eps = [run_episode(policy, embodiment, spec, d) for d in spec.starts()]
+    bad = next((e for e in eps if e.status == "failed"), None)
+    summary = [{"start_before_edge_m": d, "result_m": e.result_m, "fell": e.fell, "status": e.status}
+               for d, e in zip(spec.starts(), eps, strict=True)]
+    if bad is not None:
+        return TrialOutcome("failed", None, reason=bad.reason, seconds=bad.seconds, episodes=summary)
+    mean = round(float(np.mean([e.result_m for e in eps])), 4)
+    return TrialOutcome("done", mean, walked_through=all(e.walked_through for e in eps), fell=any(e.fell for e in eps),
+                        seconds=round(sum(e.seconds for e in eps), 3), max_x_m=max(e.max_x_m for e in eps),
+                        episodes=summary)
+
+
+def run_episode(policy, embodiment: Embodiment, spec: TrialSpec, start_before_edge_m: float) -> TrialOutcome:
+    """One episode: start ``start_before_edge_m`` before the edge, walk, score (module docstring)."""
+    from sim_twin import robot
+    from sim_twin.policy_io import FORWARD_COMMAND, OBS_DIM, action_to_q_des, build_observation, projected_gravity
+    from sim_twin.terrain import Terrain
+    from sim_twin.twin import JointCommand, Twin
+
+    twin = Twin(embodiment, Terrain("step", spec.step_height, start_before_edge_m), seed=spec.seed)
+    edge = start_before_edge_m
+    x0 = float(twin.base_position[0])
+    command = FORWARD_COMMAND if policy_obs_dim(policy) == OBS_DIM + 3 else None
+    kp = np.full(robot.NUM_JOINTS, robot.POLICY_KP)
+    kd = np.full(robot.NUM_JOINTS, robot.POLICY_KD)
+    substeps = max(1, round(POLICY_DT / twin.dt))
+    policy.reset([embodiment])
+    last = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
+    max_x = x0
+    n_steps = int(math.ceil(spec.max_seconds / POLICY_DT))
+    fell = False
+    t = 0.0
+    for _ in range(n_steps):
+        s = twin.state()
+        obs = build_observation(s.v_body, s.omega_body, projected_gravity(s.quat), s.q, s.qd, last, command)
+        try:
+            action = np.asarray(policy.act(obs[None, :]), dtype=np.float32).reshape(-1)
+        except Exception as exc:  # a policy that crashes is a failed trial, with the reason
+            return TrialOutcome("failed", None, reason=f"policy raised {type(exc).__name__}: {exc}", seconds=t)
+        if action.shape != (robot.NUM_JOINTS,) or not np.all(np.isfinite(action)):
+            return TrialOutcome("failed", None, reason="policy returned a non-finite or mis-shaped action", seconds=t)
+        twin.set_command(JointCommand.spi_debug(action_to_q_des(action.astype(np.float64)), kp, kd))
+        twin.step(substeps)
+        t += POLICY_DT
+        last = action
+        if not np.all(np.isfinite(twin.data.qpos)):
+            return TrialOutcome("failed", None, reason="simulation became unstable (non-finite state)", seconds=t)
+        if twin.fallen():
+            fell = True
+            break
+        max_x = max(max_x, float(twin.base_position[0]))
+        if max_x - edge >= spec.cap_m:
+            break
+    past = float(np.clip(max_x - edge, 0.0, spec.cap_m))
+    walked = past >= spec.cap_m - 1e-9
+    return TrialOutcome("done", round(past, 4), walked_through=walked, fell=fell, seconds=round(t, 3),
+                        max_x_m=round(max_x, 4))
+
+
+# --- hardware: start `eat-deploy run` for the operator ----------------------------------------------
+def hardware_run_command(morphology: Path, log: Path, controller: str | None, seconds: float | None) -> list[str]:
+    """The ``eat-deploy run`` command line for one hardware trial (the operator still types the result)."""
+    cmd = [sys.executable, "-m", "eat_deploy.cli", "run", "--morphology", str(morphology), "--log", str(log), "--json"]
+    if controller:
+        cmd += ["--policy", controller]
+    if seconds:
+        cmd += ["--seconds", f"{seconds:g}"]
+    return cmd
+
+
+def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
+    """Run ``eat-deploy run`` attached to this terminal; (exit code, its JSON summary or None)."""
+    import json
+
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
+    summary = None
+    for line in reversed(proc.stdout.strip().splitlines()):
+        try:
+            summary = json.loads(line)
+            break
+        except json.JSONDecodeError:
+            continue
+    return proc.returncode, summary if isinstance(summary, dict) else None

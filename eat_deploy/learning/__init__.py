@@ -1,0 +1,1 @@
+"""Training, evaluation and reporting of the multi-embodiment policies (EAT, EABC, Transformer)."""

@@ -1,0 +1,163 @@
+"""Re-run the logged policy on the logged observations and diff against the logged commands.
+
+The controller (``eat-deploy run``) writes, per policy step, the command on ``spi_debug_cmd``
+and then one ``eat_telemetry_t`` carrying the observation it built with the one shared
+builder (``sim_twin.policy_io.build_observation``), the raw action and the q_des it sent, the
+embodiment and the policy name.  This module pairs each policy-mode telemetry message with the
+command sent just before it, feeds the observations *in order* to a fresh copy of the policy
+(``policy.reset([embodiment])`` at the start of every policy episode, so sequence models get
+their history), maps the action to q_des exactly as the controller does (``action_to_q_des``,
+then ``safety.clamp_q_des`` against the previous command) and compares with the logged
+command's q_des, joint by joint.
+
+Differences come from float32 on the wire (~1e-7 rad) unless the policy, the action map or the
+clamp changed, or the policy is not deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from eat_deploy.replay.reader import Event
+from lcm_types import eat_telemetry_t
+from lcm_types.fast import decode_leg_control_command
+
+COMMAND_CHANNEL = "spi_debug_cmd"
+TELEMETRY_CHANNEL = "eat_telemetry"
+POLICY_MODE = 3
+DEFAULT_TOLERANCE = 1e-4
+
+
+class NothingToCompare(Exception):
+    """The log has no policy-mode telemetry paired with a command."""
+
+
+@dataclass
+class PolicyStep:
+    observation: np.ndarray  # (45,) float32
+    action: np.ndarray  # (12,) logged raw action
+    command_q_des: np.ndarray  # (12,) q_des of the logged spi_debug_cmd
+    previous_q_des: np.ndarray | None  # q_des of the command before it (the clamp's reference)
+    embodiment: list[float]
+    policy: str
+    sequence: int
+    new_episode: bool
+    timestamp: int
+
+
+def extract_steps(events: list[Event], command_channel: str = COMMAND_CHANNEL,
+                  telemetry_channel: str = TELEMETRY_CHANNEL) -> tuple[list[PolicyStep], dict]:
+    """Policy steps in log order, and counts of what could not be used."""
+    steps: list[PolicyStep] = []
+    stats = {"telemetry": 0, "commands": 0, "undecodable": 0, "unpaired_telemetry": 0, "sequence_gaps": 0}
+    last_cmd = prev_cmd = None
+    fresh_cmd = False
+    prev_mode = None
+    prev_seq = None
+    for e in events:
+        if e.channel == command_channel:
+            try:
+                q_des = decode_leg_control_command(e.data)["q_des"].astype(np.float64)
+            except ValueError:
+                stats["undecodable"] += 1
+                continue
+            stats["commands"] += 1
+            prev_cmd, last_cmd, fresh_cmd = last_cmd, q_des, True
+        elif e.channel == telemetry_channel:
+            try:
+                m = eat_telemetry_t.decode(e.data)
+            except Exception:  # noqa: BLE001 - any decoder failure is a damaged message
+                stats["undecodable"] += 1
+                continue
+            stats["telemetry"] += 1
+            if m.mode == POLICY_MODE:
+                new_episode = prev_mode != POLICY_MODE
+                if not new_episode and prev_seq is not None and m.sequence != prev_seq + 1:
+                    stats["sequence_gaps"] += 1
+                if fresh_cmd and last_cmd is not None:
+                    steps.append(PolicyStep(
+                        observation=np.asarray(m.observation, dtype=np.float32),
+                        action=np.asarray(m.action, dtype=np.float64),
+                        command_q_des=last_cmd,
+                        previous_q_des=prev_cmd,
+                        embodiment=[float(v) for v in m.embodiment],
+                        policy=m.policy,
+                        sequence=int(m.sequence),
+                        new_episode=new_episode or not steps,
+                        timestamp=e.timestamp,
+                    ))
+                else:
+                    stats["unpaired_telemetry"] += 1
+            prev_mode, prev_seq = m.mode, int(m.sequence)
+            fresh_cmd = False
+    return steps, stats
+
+
+def load_named_policy(name: str):
+    """The policy for a telemetry name or a path: ``stand``, a bundled name, a checkpoint folder."""
+    if name == "stand":
+        from eat_deploy.control.controller import StandPolicy
+
+        return StandPolicy()
+    from eat_deploy.policy.base import load_policy
+
+    return load_policy(name)
+
+
+def check_policy(events: list[Event], policy=None, tolerance: float = DEFAULT_TOLERANCE) -> dict:
+    """Re-run and diff; ``policy`` overrides the name in the telemetry (an object or a name/path)."""
+    from eat_deploy.control import safety
+    from eat_deploy.control.controller import policy_obs_dim
+    from sim_twin.embodiment import Embodiment
+    from sim_twin.policy_io import COMMAND_SCALE, FORWARD_COMMAND, OBS_DIM, action_to_q_des
+
+    steps, stats = extract_steps(events)
+    if not steps:
+        raise NothingToCompare(
+            f"no policy steps to compare: {stats['telemetry']} telemetry messages on {TELEMETRY_CHANNEL!r} "
+            f"(none in policy mode paired with a command), {stats['commands']} commands on {COMMAND_CHANNEL!r}")
+    names = sorted({s.policy for s in steps})
+    if policy is None:
+        if len(names) > 1:
+            raise NothingToCompare(f"the log holds several policies ({', '.join(names)}); pass --policy")
+        policy = names[0]
+    pol = load_named_policy(policy) if isinstance(policy, str) else policy
+    obs_dim = policy_obs_dim(pol)
+    extra = None
+    if obs_dim == OBS_DIM + 3:
+        extra = (FORWARD_COMMAND * COMMAND_SCALE).astype(np.float32)
+    elif obs_dim != OBS_DIM:
+        raise NothingToCompare(f"policy {getattr(pol, 'name', policy)!r} takes {obs_dim} observation dims; "
+                               f"telemetry carries {OBS_DIM}")
+    diffs = np.zeros((len(steps), 12))
+    action_diffs = np.zeros((len(steps), 12))
+    episodes = 0
+    for i, s in enumerate(steps):
+        if s.new_episode:
+            pol.reset([Embodiment.from_sequence(s.embodiment)])
+            episodes += 1
+        obs = s.observation if extra is None else np.concatenate([s.observation, extra])
+        action = np.asarray(pol.act(obs[None, :]), dtype=np.float32).reshape(-1)
+        q_des = action_to_q_des(action.astype(np.float64))
+        q_des, _ = safety.clamp_q_des(q_des, s.previous_q_des)
+        diffs[i] = np.abs(q_des - s.command_q_des)
+        action_diffs[i] = np.abs(action.astype(np.float64) - s.action)
+    max_diff = float(np.nanmax(diffs)) if np.all(np.isfinite(diffs)) else float("inf")
+    worst = int(np.argmax(diffs.max(axis=1)))
+    return {
+        "policy": getattr(pol, "name", str(policy)),
+        "logged_policy": names[0] if len(names) == 1 else names,
+        "commands_compared": len(steps),
+        "episodes": episodes,
+        "max_abs_diff": max_diff,
+        "mean_abs_diff": float(diffs.mean()),
+        "per_joint_max": diffs.max(axis=0).tolist(),
+        "per_joint_mean": diffs.mean(axis=0).tolist(),
+        "action_max_abs_diff": float(action_diffs.max()),
+        "worst_step_sequence": steps[worst].sequence,
+        "tolerance": tolerance,
+        "passed": bool(max_diff <= tolerance),
+        **{k: v for k, v in stats.items() if k != "telemetry"},
+    }

@@ -1,0 +1,109 @@
+"""Expert datasets: collection round trip, resume, and schema validation on open."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from eat_deploy.commands.collect import collect
+from eat_deploy.commands.experts import shape_name, write_manifest
+from eat_deploy.data.dataset import DatasetError, open_dataset
+from eat_deploy.errors import UserError
+from eat_deploy.policy.expert import export_actor
+from sim_twin.embodiment import Embodiment
+from sim_twin.policy_io import OBS_DIM
+
+SHAPES = [Embodiment(0.3, 0.2, 0.2), Embodiment(0.2, 0.3, 0.25)]
+SPEC = ";".join(str(e) for e in SHAPES)
+
+
+@pytest.fixture(scope="module")
+def experts(tmp_path_factory):
+    """Two small random-weight 'experts' (the schema, not the gait, is under test)."""
+    d = tmp_path_factory.mktemp("experts")
+    rng = np.random.default_rng(0)
+    rows = []
+    for e in SHAPES:
+        dims = (OBS_DIM, 32, 12)
+        layers = [(rng.normal(0, 0.05, (dims[i + 1], dims[i])).astype(np.float32), np.zeros(dims[i + 1], np.float32))
+                  for i in range(2)]
+        name = shape_name(e.to_list())
+        export_actor(d / name, layers, embodiment=e, extra={})
+        rows.append({"name": name, "shape": e.to_list(), "checkpoint": name + "/", "pass": False, "gate": {}})
+    write_manifest(d, {"version": 1, "experts": rows})
+    return d
+
+
+def test_round_trip_and_resume(experts, tmp_path):
+    out = tmp_path / "d.h5"
+    res = collect(experts, SPEC, 2, out, envs_per_shape=2, seconds=0.4, nthread=1)
+    assert res["trajectories"] == [2, 2]
+    with open_dataset(out) as ds:
+        arr = ds.arrays()
+        n = ds.num_steps
+        assert arr["observations"].shape == (n, OBS_DIM) and arr["actions"].shape == (n, 12)
+        assert ds.num_trajectories == 4 and ds.attrs["complete"] is True or ds.attrs["complete"] == 1
+        assert ds.attrs["obs_layout"]["obs_dim"] == OBS_DIM
+        assert ds.attrs["expert_ids"] == [shape_name(e.to_list()) for e in SHAPES]
+        assert ds.attrs["dt"] == 0.005 and ds.attrs["decimation"] == 4
+        assert ds.attrs["command"] == [0.5, 0.0, 0.0]
+        trajs = list(ds.trajectories())
+        for t in trajs:
+            # every trajectory ends in a terminal or a time-out, and only there
+            end = t.terminals | t.timeouts
+            assert end[-1] and not end[:-1].any()
+            np.testing.assert_allclose(t.embodiment, np.tile(SHAPES[t.shape_id].as_array(), (len(t.rewards), 1)))
+        # the first observation of an episode has zero previous action
+        assert np.all(trajs[0].observations[0, 33:45] == 0)
+        first = arr["observations"].copy()
+    # resume: ask for 3 per shape, keep what is there
+    res = collect(experts, SPEC, 3, out, envs_per_shape=2, seconds=0.4, nthread=1)
+    with open_dataset(out) as ds:
+        assert ds.num_trajectories == 6
+        np.testing.assert_array_equal(ds["observations"][: len(first)], first)
+        counts = np.bincount(ds["traj_shape_id"][...])
+        assert counts.tolist() == [3, 3]
+    # resuming with other shapes is refused with a clear error
+    with pytest.raises(DatasetError, match="cannot resume"):
+        collect(experts, str(SHAPES[0]), 3, out, nthread=1)
+
+
+def test_missing_expert_is_a_user_error(experts, tmp_path):
+    with pytest.raises(UserError, match="no expert"):
+        collect(experts, "0.4,0.3,0.3", 1, tmp_path / "x.h5")
+
+
+def _valid_file(experts, tmp_path):
+    out = tmp_path / "v.h5"
+    collect(experts, str(SHAPES[0]), 1, out, envs_per_shape=1, seconds=0.1, nthread=1)
+    return out
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda h: h.attrs.__setitem__("format", "d4rl"), "not an eat-deploy"),
+        (lambda h: h.attrs.__setitem__("format_version", 99), "version 99"),
+        (lambda h: h.attrs.__setitem__("obs_layout", json.dumps({"obs_version": 0})), "layout version"),
+        (lambda h: h.__delitem__("actions"), "'actions' missing"),
+        (lambda h: h.attrs.__delitem__("expert_ids"), "expert_ids"),
+        (lambda h: h["traj_length"].__setitem__(0, 1), "does not tile"),
+    ],
+)
+def test_schema_validation(experts, tmp_path, damage, message):
+    out = _valid_file(experts, tmp_path)
+    with h5py.File(out, "a") as h:
+        damage(h)
+    with pytest.raises(DatasetError, match=message):
+        open_dataset(out)
+
+
+def test_not_hdf5_or_missing(tmp_path):
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    with pytest.raises(DatasetError, match="HDF5"):
+        open_dataset(tmp_path / "junk.h5")
+    with pytest.raises(DatasetError, match="no such"):
+        open_dataset(tmp_path / "none.h5")

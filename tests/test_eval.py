@@ -1,0 +1,63 @@
+"""Evaluation: batched rollouts on 2 cells write valid JSON and a PNG; the report page is written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parent.parent
+CELLS = "0.3,0.2,0.2;0.2,0.25,0.3"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    from eat_deploy.learning.synthetic import make_dataset
+    from eat_deploy.learning.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("eval")
+    data = make_dataset(root / "tiny.h5", trajectories=2, steps=50)
+    for name, model in (("eat", "eat"), ("eabc", "eabc")):
+        cfg = TrainConfig(model=model, horizon=3, d_model=16, n_layer=1, n_head=1, batch_size=8, steps=5, warmup=2,
+                          hidden=[32], threads=1, export_onnx=False)
+        train(cfg, data, root / "runs" / name, progress=False, log=lambda m: None)
+    return root / "runs"
+
+
+def test_eval_two_cells_json_and_png(runs, tmp_path):
+    out = tmp_path / "ev"
+    r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "eval", "--policy", str(runs / "eat"), "--policy",
+                        str(runs / "eabc"), "--grid", CELLS, "--trials", "2", "--agents", "2", "--seconds", "0.6",
+                        "--threads", "1", "--json", "--out", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)
+    assert set(res["policies"]) == {"eat", "eabc"}
+    for p in res["policies"].values():
+        assert {"mean", "std", "cells", "cells_above_10", "fall_rate", "distance_m", "best_cells"} <= set(p)
+        assert [c["shape"] for c in p["cells"]] == [[0.3, 0.2, 0.2], [0.2, 0.25, 0.3]]
+        for c in p["cells"]:
+            assert {"mean", "std", "distance_m", "fall_rate"} <= set(c)
+    assert sum(p["best_cells"] for p in res["policies"].values()) == 2
+    assert len(res["best"]) == 2
+    assert json.loads((out / "eval.json").read_text())["grid"] == CELLS
+    assert (out / "heatmap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_writes_results_page(runs, tmp_path):
+    from eat_deploy.learning.report import report
+
+    out = tmp_path / "docs" / "results.md"
+    res = report(runs, out, grid="0.3,0.2,0.2", trials=1, agents=1, seconds=0.4, nthread=1, log=lambda m: None)
+    assert {"eat", "eabc"} <= set(res["methods"])
+    text = out.read_text()
+    assert "| EAT (`eat`) |" in text and "eat-deploy train --model eat" in text
+    assert (out.parent / "figures" / "results_clean.png").is_file()
+    # cached evaluations are reused
+    res2 = report(runs, out, grid="0.3,0.2,0.2", trials=1, agents=1, seconds=0.4, nthread=1, log=lambda m: None)
+    assert res2["results"]["clean"]["eat"] == res["results"]["clean"]["eat"]

@@ -1,0 +1,413 @@
+"""`eat-deploy evolve`: pure session logic, the twin trial, the operator wizard (pexpect), twin auto + resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eat_deploy.errors import UserError
+from eat_deploy.evolve import inputs
+from eat_deploy.evolve.journal import JOURNAL_NAME, Journal, read_events
+from eat_deploy.evolve.session import OPTIMIZER_NAME, Session, SessionConfig
+from eat_deploy.evolve.trial import TrialSpec, run_twin_trial
+from sim_twin.embodiment import PAPER_STOCK
+
+ROOT = Path(__file__).resolve().parent.parent
+CLI = [sys.executable, "-m", "eat_deploy.cli", "evolve"]
+
+
+def _env() -> dict:
+    env = dict(os.environ, TERM="dumb", COLUMNS="120", PYTHONUNBUFFERED="1")
+    env.pop("NO_COLOR", None)
+    return env
+
+
+def fake_distance(b) -> float:
+    e = b.embodiment
+    return round(max(0.0, 1.4 - 8 * abs(e.torso - 0.33) - 5 * abs(e.front_tibia - 0.22) - 5 * abs(e.hind_tibia - 0.19)),
+                 4)
+
+
+@pytest.fixture(scope="module")
+def zero_policy(tmp_path_factory) -> Path:
+    """A checkpoint whose action is always 0 (holds the default pose): machinery tests need no walker."""
+    from eat_deploy.policy.expert import export_actor
+
+    d = tmp_path_factory.mktemp("zero") / "zero"
+    export_actor(d, [(np.zeros((12, 45), np.float32), np.zeros(12, np.float32))], embodiment=PAPER_STOCK,
+                 extra={"note": "test policy: zero action"})
+    return d
+
+
+# --- operator input -----------------------------------------------------------------------------------
+def test_parse_result():
+    assert inputs.parse_result("0.42") == inputs.ResultInput("done", 0.42)
+    assert inputs.parse_result(" 0.42 m ").result_m == 0.42
+    assert inputs.parse_result("w") == inputs.ResultInput("done", 1.5, walked_through=True)
+    assert inputs.parse_result("1.5").walked_through
+    assert inputs.parse_result("f fell at the edge") == inputs.ResultInput("failed", reason="fell at the edge")
+    assert inputs.parse_result("failed: E-stop").reason == "E-stop"
+    assert inputs.parse_result("r").kind == "rerun" and inputs.parse_result("s").kind == "skip"
+    assert inputs.parse_result("quit").kind == "quit"
+    for bad, msg in (("0,4x", "not a distance"), ("-0.1", "cannot be negative"), ("2.3", "past the 1.5 m cap"),
+                     ("f", "needs a reason"), ("", "type the result"), ("u", "undo is offered")):
+        with pytest.raises(inputs.InputError, match=msg):
+            inputs.parse_result(bad)
+
+
+def test_parse_build_and_lengths():
+    assert inputs.parse_build_choice(" Y ") == "y" and inputs.parse_build_choice("undo") == "u"
+    with pytest.raises(inputs.InputError, match="not understood: 'yy'"):
+        inputs.parse_build_choice("yy")
+    assert inputs.parse_measured("", 0.22, 0.22) == 0.22
+    assert inputs.parse_measured("0.2213", 0.22, 0.22) == 0.2213
+    with pytest.raises(inputs.InputError, match="more than 10 mm"):
+        inputs.parse_measured("221", 0.22, 0.22)
+    assert inputs.parse_spacers("S40+S10") == ["S40", "S10"] and inputs.parse_spacers("none") == []
+
+
+# --- session logic (no terminal) ------------------------------------------------------------------------
+def _run(s: Session, n: int, undo_after: int | None = None) -> list[tuple]:
+    seq = []
+    for i in range(n):
+        b, x, _ = s.suggest()
+        s.record_build(b, x)
+        s.record_result("done", fake_distance(b))
+        seq.append(b.x)
+        if undo_after is not None and i == undo_after:
+            s.undo()
+    return seq
+
+
+def test_resume_is_exact_from_pickle_and_from_journal(tmp_path):
+    cfg = lambda: SessionConfig(mode="twin", controller="x", seed=3, iterations=10, n_initial_points=2)  # noqa: E731
+    ref = Session(tmp_path / "ref", cfg())
+    ref_seq = _run(ref, 5, undo_after=2)
+    # the same session interrupted after every trial, alternately resumed from the pickle and without it
+    d = tmp_path / "cut"
+    seq = []
+    for i in range(5):
+        s = Session(d, cfg())
+        if i % 2 and (d / OPTIMIZER_NAME).exists():
+            (d / OPTIMIZER_NAME).unlink()  # crash between the journal append and the pickle write
+        seq += _run(s, 1, undo_after=0 if i == 2 else None)
+    assert seq == ref_seq
+    a, b = Session(d, readonly=True).status(), ref.status()
+    assert [t["x"] for t in a["trials"]] == [t["x"] for t in b["trials"]]
+    assert [t["status"] for t in a["trials"]] == ["done"] * 2 + ["undone"] + ["done"] * 2
+    assert Session(d, cfg()).suggest()[1] == ref.suggest()[1]
+    # the optimiser holds exactly the active trials, as built
+    opt = Session(d, cfg())._load_opt()
+    assert [tuple(x) for x in opt.Xi] == [tuple(t["x"]) for t in a["trials"] if t["status"] == "done"]
+
+
+def test_as_built_is_told_and_skip_moves_on(tmp_path):
+    s = Session(tmp_path / "s", SessionConfig(seed=0, iterations=5))
+    b, x, _ = s.suggest()
+    s.skip(b)
+    b2, x2, _ = s.suggest()
+    assert x2 != x
+    built = s.space.as_built(s.space.index_of("T20", "T19", ["S10", "S10", "S10"]), spacer_ids=["S10"] * 3,
+                             front_measured_m=0.2011)
+    s.record_build(built, x2)
+    s.record_result("failed", reason="fell at the edge")
+    st = s.status()
+    t = st["trials"][0]
+    assert t["suggested_x"] == list(x2) and t["x"] == list(built.x)
+    assert t["embodiment"] == [0.3, 0.2011, 0.19] and t["status"] == "failed" and t["result_m"] is None
+    assert st["skipped"][0]["x"] == list(x)
+    assert [tuple(v) for v in s._load_opt().Xi] == [built.x] and s._load_opt().yi == [0.0]
+
+
+def test_pending_build_survives_and_settings_must_match(tmp_path):
+    d = tmp_path / "s"
+    s = Session(d, SessionConfig(seed=1, iterations=3))
+    b, x, _ = s.suggest()
+    s.record_build(b, x)
+    s2 = Session(d, expect={"seed": 1})
+    b2, x2, resumed = s2.suggest()
+    assert resumed and b2.x == b.x and s2.pending.index == 1
+    with pytest.raises(UserError, match="undo"):
+        s2.undo()
+    with pytest.raises(UserError, match=r"seed \(session: 1, now: 2\)"):
+        Session(d, expect={"seed": 2})
+    with pytest.raises(UserError, match="no evolution session"):
+        Session(tmp_path / "none", readonly=True)
+
+
+def test_torn_journal_line_is_ignored_and_repaired(tmp_path):
+    p = tmp_path / JOURNAL_NAME
+    j = Journal(p)
+    j.append("session", config={})
+    with open(p, "ab") as f:
+        f.write(b'{"event": "result", "ind')  # power loss mid-write
+    assert [e["event"] for e in read_events(p)] == ["session"]
+    Journal(p).append("skip", x=[0, 0, 0])
+    assert [e["event"] for e in read_events(p)] == ["session", "skip"]
+    p.write_bytes(p.read_bytes().replace(b'"skip"', b'"skip') + b'{"event": "x"}\n')
+    with pytest.raises(UserError, match="line 2 is not a JSON event"):
+        read_events(p)
+
+
+def test_status_never_changes_the_session(tmp_path):
+    d = tmp_path / "s"
+    s = Session(d, SessionConfig(seed=0, iterations=4))
+    _run(s, 2)
+    (d / OPTIMIZER_NAME).unlink()
+    before = {p.name: p.read_bytes() for p in d.iterdir()}
+    out = subprocess.run(CLI + ["--session", str(d), "--status", "--json"], capture_output=True, text=True,
+                         timeout=120, env=_env(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    st = json.loads(out.stdout)
+    assert [t["index"] for t in st["trials"]] == [1, 2] and st["best"]["result_m"] == max(
+        t["result_m"] for t in st["trials"])
+    assert {p.name: p.read_bytes() for p in d.iterdir()} == before
+
+
+# --- the twin trial ---------------------------------------------------------------------------------------
+class _Raises:
+    name, config = "raises", {}
+
+    def reset(self, embodiments):
+        self.e = embodiments
+
+    def act(self, obs):
+        raise RuntimeError("boom")
+
+
+class _NaN(_Raises):
+    def act(self, obs):
+        return np.full((1, 12), np.nan, np.float32)
+
+
+def test_twin_trial_outcomes(zero_policy):
+    from eat_deploy.policy.base import load_policy
+
+    spec = TrialSpec(max_seconds=0.5)
+    out = run_twin_trial(load_policy(zero_policy), PAPER_STOCK, spec)
+    assert out.status == "done" and out.result_m == 0.0 and not out.walked_through and not out.fell
+    assert out.seconds == pytest.approx(0.5)
+    spec2 = TrialSpec(max_seconds=0.2, repeats=2)
+    assert spec2.starts() == [0.5, 0.575]
+    out = run_twin_trial(load_policy(zero_policy), PAPER_STOCK, spec2)
+    assert out.result_m == 0.0 and [e["start_before_edge_m"] for e in out.episodes] == [0.5, 0.575]
+    with pytest.raises(ValueError, match="repeats"):
+        TrialSpec(repeats=0)
+    p = _Raises()
+    out = run_twin_trial(p, PAPER_STOCK, spec)
+    assert out.status == "failed" and "RuntimeError: boom" in out.reason and p.e == [PAPER_STOCK]
+    assert "non-finite" in run_twin_trial(_NaN(), PAPER_STOCK, spec).reason
+
+
+# --- the real terminal program ---------------------------------------------------------------------------------
+def _spawn(args, timeout=90):
+    pexpect = pytest.importorskip("pexpect")
+    return pexpect.spawn(CLI[0], CLI[1:] + args, encoding="utf-8", dimensions=(40, 120), env=_env(), cwd=str(ROOT),
+                         timeout=timeout)
+
+
+BUILD = "Build it, then:"
+
+
+@pytest.mark.timeout(300)
+def test_operator_session_with_typo_undo_kill_and_resume(tmp_path):
+    import pexpect
+
+    d = tmp_path / "op"
+    args = ["--session", str(d), "--iterations", "3", "--seed", "0"]
+    child = _spawn(args)
+    child.expect(BUILD)
+    child.sendline("yy")  # typo at the build prompt
+    child.expect("rejected: not understood: 'yy'")
+    child.expect(BUILD)
+    child.sendline("y")
+    child.expect("result of trial 1")
+    child.sendline("0.3")
+    child.expect("recorded trial 1: 0.30 m")
+    child.expect(BUILD)
+    child.sendline("y")
+    child.expect("result of trial 2")
+    child.sendline("0,4x")  # typo in the result
+    child.expect("rejected: not a distance: '0,4x'")
+    child.expect("result of trial 2")
+    child.sendline("0.4")
+    child.expect("recorded trial 2: 0.40 m")
+    child.expect(BUILD)
+    child.sendline("u")
+    child.expect("undone: trial 2")
+    child.expect(BUILD)
+    child.sendline("y")
+    child.expect("result of trial 3")
+    built = [e for e in read_events(d / JOURNAL_NAME) if e["event"] == "build"][-1]
+    child.kill(signal.SIGKILL)  # power loss with trial 3 built but not measured
+    child.wait()
+    assert not child.isalive()
+
+    child = _spawn(args)
+    child.expect("resuming: 2 trial")
+    child.expect("trial 3 was built")
+    child.expect("result of trial 3")
+    child.sendline("0.5")
+    child.expect("recorded trial 3: 0.50 m")
+    child.expect(BUILD)
+    child.sendline("m")
+    child.expect("measured front tube")
+    child.sendline("")
+    child.expect("measured hind tube")
+    child.sendline("2")
+    child.expect("rejected: 2 m is more than 10 mm")
+    child.sendline("")
+    child.expect("result of trial 4")
+    child.sendline("f fell at the edge")
+    child.expect("finished: trial budget reached")
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 0
+
+    st = json.loads(subprocess.run(CLI + ["--session", str(d), "--status", "--json"], capture_output=True, text=True,
+                                   timeout=120, env=_env(), cwd=ROOT, check=True).stdout)
+    assert [(t["index"], t["status"], t["result_m"]) for t in st["trials"]] == [
+        (1, "done", 0.3), (2, "undone", 0.4), (3, "done", 0.5), (4, "failed", None)]
+    assert st["trials"][2]["x"] == built["x"]  # the resumed trial is the one that was built
+    assert st["trials"][3]["reason"] == "fell at the edge"
+    assert st["best"]["index"] == 3 and st["finished"] and st["pending"] is None
+    events = read_events(d / JOURNAL_NAME)
+    assert [e["index"] for e in events if e["event"] == "result"] == [1, 2, 3, 4]  # nothing lost or duplicated
+    assert (d / "convergence.png").stat().st_size > 1000 and "Trial 3: **0.50 m**" in (d / "report.md").read_text()
+
+
+@pytest.mark.timeout(300)
+def test_twin_auto_killed_after_two_trials_then_resumed(tmp_path, zero_policy):
+    d = tmp_path / "tw"
+    args = ["--twin", "--auto", "--controller", str(zero_policy), "--session", str(d), "--iterations", "4",
+            "--seed", "0", "--max-seconds", "0.3"]
+    proc = subprocess.Popen(CLI + args, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if sum(e["event"] == "result" for e in read_events(d / JOURNAL_NAME)) >= 2:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    n_before = sum(e["event"] == "result" for e in read_events(d / JOURNAL_NAME))
+    assert 2 <= n_before < 4
+    out = subprocess.run(CLI + args + ["--json"], capture_output=True, text=True, timeout=180, env=_env(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    st = json.loads(subprocess.run(CLI + ["--session", str(d), "--status", "--json"], capture_output=True, text=True,
+                                   timeout=120, env=_env(), cwd=ROOT, check=True).stdout)
+    done = [t for t in st["trials"] if t["status"] == "done"]
+    assert len(done) == 4 and len({tuple(t["x"]) for t in done}) == 4
+    assert [t["index"] for t in st["trials"]] == [1, 2, 3, 4]
+    assert all(t["result_m"] == 0.0 and t["seconds"] == pytest.approx(0.3) for t in done)
+    assert (d / "convergence.png").stat().st_size > 1000 and (d / "report.md").exists()
+    # a finished session started again changes nothing and says so
+    again = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120, env=_env(), cwd=ROOT)
+    assert again.returncode == 0 and "finished" in again.stdout
+    assert sum(e["event"] == "result" for e in read_events(d / JOURNAL_NAME)) == 4
+
+
+@pytest.mark.timeout(300)
+def test_compare_writes_only_its_section(tmp_path, zero_policy):
+    md = tmp_path / "results.md"
+    md.write_text("# Results\n\n## Someone else's section\n\nkeep me\n")
+    args = [*CLI, "compare", "--controller", str(zero_policy), "--out", str(tmp_path / "cmp"), "--iterations", "2",
+            "--max-seconds", "0.2", "--results-md", str(md), "--json"]
+    for _ in range(2):  # the second run resumes the finished sessions and rewrites the section in place
+        out = subprocess.run(args, capture_output=True, text=True, timeout=180, env=_env(), cwd=ROOT)
+        assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["controllers"]["zero"][0]["curve"] == [0.0, 0.0]
+    text = md.read_text()
+    assert text.startswith("# Results\n\n## Someone else's section\n\nkeep me\n")
+    assert text.count("## Evolution") == 1 and "cmp/compare.png" in text
+    assert (tmp_path / "cmp" / "compare.png").exists()
+
+
+def test_wizard_hardware_launch_path_without_a_tty(tmp_path):
+    """The thin UI with scripted answers: launch `eat-deploy run` (faked), re-run, then the result."""
+    from rich.console import Console
+
+    from eat_deploy.evolve.trial import hardware_run_command, launch_hardware_run
+    from eat_deploy.evolve.wizard import Wizard, write_trial_files
+
+    s = Session(tmp_path / "hw", SessionConfig(seed=0, iterations=1, controller="eat"))
+    launched = []
+
+    def launcher(session, build, index):
+        morph, log = write_trial_files(session, build, index)
+        assert json.loads(morph.read_text())["embodiment"] == build.embodiment.to_list()
+        cmd = hardware_run_command(morph, log, session.config.controller, 15)
+        assert cmd[3:] == ["run", "--morphology", str(morph), "--log", str(log), "--json", "--policy", "eat",
+                           "--seconds", "15"]
+        fake = [sys.executable, "-c", "print('standing'); print('{\"distance_m\": 1.1, \"fell\": false}')"]
+        code, summary = launch_hardware_run(fake)
+        launched.append(index)
+        return {**summary, "exit_code": code}
+
+    answers = iter(["m", "0.2301", "", "y", "r", "y", "1.7", "0.9"])
+    console = Console(file=open(os.devnull, "w"), record=True, width=120)  # noqa: SIM115
+    out = Wizard(s, console, ask=lambda prompt: next(answers), hardware_launcher=launcher).run()
+    assert out == "finished" and launched == [1, 1]
+    text = console.export_text()
+    assert "odometry distance 1.1 m" in text and "re-running trial 1" in text and "past the 1.5 m cap" in text
+    t = s.status()["trials"][0]
+    assert t["result_m"] == 0.9 and t["parts"]["front_tube_measured_m"] == 0.2301
+    assert t["run"]["distance_m"] == 1.1
+    assert [e["event"] for e in read_events(s.dir / JOURNAL_NAME)] == ["session", "build", "rerun", "result",
+                                                                         "finish"]
+
+
+def test_trial_command_json(zero_policy):
+    out = subprocess.run(CLI + ["trial", "--controller", str(zero_policy), "--step-height", "0.05,0.1",
+                                "--max-seconds", "0.2", "--json"], capture_output=True, text=True, timeout=120,
+                         env=_env(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    assert [(r["step_height"], r["status"], r["result_m"]) for r in rows] == [(0.05, "done", 0.0), (0.1, "done", 0.0)]
+    assert rows[0]["embodiment"] == [0.3, 0.2, 0.2]
+
+
+def test_stop_rules(tmp_path):
+    hw = Session(tmp_path / "hw", SessionConfig(mode="hardware", iterations=5))
+    b, x, _ = hw.suggest()
+    hw.record_build(b, x)
+    hw.record_result("done", 1.5, walked_through=True)
+    assert hw.finished and hw.stop_reason() == "cap"  # the paper's rule on the robot
+    tw = Session(tmp_path / "tw", SessionConfig(mode="twin", controller="x", iterations=2))
+    for v in (1.5, 0.2):
+        assert not tw.finished
+        b, x, _ = tw.suggest()
+        tw.record_build(b, x)
+        tw.record_result("done", v)
+    st = tw.status()  # the twin runs its whole budget (equal-length curves); the cap trial is reported
+    assert tw.finished and st["stop_reason"] == "budget" and st["trials_to_cap"] == 1
+    assert Session(tmp_path / "tw", iterations=3, stop_at_cap=True).stop_reason() == "cap"
+
+
+def test_discarded_build_is_not_suggested_again(tmp_path):
+    s = Session(tmp_path / "s", SessionConfig(seed=0, iterations=3))
+    b, x, _ = s.suggest()
+    s.record_build(b, x)
+    s.discard("tube T23 is bent")
+    b2, x2, _ = s.suggest()
+    assert x2 != x and s.next_index == 1
+    assert Session(tmp_path / "s").suggest()[1] == x2  # the same after a resume
+    assert s.status()["skipped"] == [{"x": list(x), "embodiment": b.embodiment.to_list(), "reason": "tube T23 is bent"}]
+
+
+def test_one_writer_per_session(tmp_path):
+    d = tmp_path / "s"
+    s = Session(d, SessionConfig(seed=0), lock=True)
+    with pytest.raises(UserError, match="in use by another"):
+        Session(d, lock=True)
+    assert Session(d, readonly=True).status()["trials"] == []  # --status still reads
+    s._lock_file.close()
+    Session(d, lock=True)

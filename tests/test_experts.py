@@ -1,0 +1,143 @@
+"""PPO experts: a short rsl-rl run learns, export/load round trip, the gate, parents, Ray."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eat_deploy.commands import experts as ex
+from eat_deploy.policy.base import PolicyError, load_policy
+from eat_deploy.policy.expert import ExpertPolicy, export_actor
+from sim_twin.embodiment import PAPER_STOCK, Embodiment
+from sim_twin.policy_io import OBS_DIM
+
+
+def _random_layers(rng, dims=(OBS_DIM, 128, 64, 32, 12), scale=0.1):
+    return [(rng.normal(0, scale, (dims[i + 1], dims[i])).astype(np.float32),
+             rng.normal(0, scale, dims[i + 1]).astype(np.float32)) for i in range(len(dims) - 1)]
+
+
+def test_short_ppo_run_increases_return(tmp_path):
+    """30 rsl-rl PPO iterations (46k steps) from scratch raise the mean per-step reward."""
+    import torch
+    from rsl_rl.algorithms import PPO
+
+    from sim_twin.env import EnvConfig, LeggedEnv
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    env = LeggedEnv(PAPER_STOCK, 64, cfg=EnvConfig(nthread=2), seed=0)
+    venv = ex.make_vec_env(env)
+    alg = PPO.construct_algorithm(venv.get_observations(), venv, ex.rsl_cfg(), "cpu")
+    obs = venv.get_observations()
+    means = []
+    for _ in range(30):
+        total = 0.0
+        with torch.inference_mode():
+            for _ in range(24):
+                actions = alg.act(obs)
+                obs, rew, dones, extras = venv.step(actions)
+                alg.process_env_step(obs, rew, dones, {"time_outs": extras["time_outs"]})
+                total += float(rew.mean())
+            alg.compute_returns(obs)
+        alg.update()
+        means.append(total / 24)
+    assert np.mean(means[-5:]) > 1.2 * np.mean(means[:5]), means
+
+
+def test_export_load_round_trip_and_errors(tmp_path):
+    rng = np.random.default_rng(0)
+    layers = _random_layers(rng)
+    export_actor(tmp_path / "e", layers, embodiment=PAPER_STOCK, extra={"training": {"steps": 1}})
+    pol = load_policy(tmp_path / "e")
+    assert isinstance(pol, ExpertPolicy) and pol.config["kind"] == "expert-mlp"
+    cfg = json.loads((tmp_path / "e" / "config.json").read_text())
+    assert cfg["obs"]["obs_dim"] == OBS_DIM and cfg["embodiment"] == [0.3, 0.2, 0.2]
+    obs = rng.normal(0, 1, (5, OBS_DIM)).astype(np.float32)
+    x = obs.astype(np.float64)
+    for i, (w, b) in enumerate(layers):
+        x = x @ w.T + b
+        if i < len(layers) - 1:
+            x = np.where(x > 0, x, np.exp(x) - 1)
+    np.testing.assert_allclose(pol.act(obs), x, atol=1e-5)
+    pol.reset([PAPER_STOCK] * 5)
+    with pytest.raises(PolicyError):
+        pol.act(obs[:, :40])
+    # corrupt weights file
+    (tmp_path / "e" / "model.safetensors").write_bytes(b"\x00" * 64)
+    with pytest.raises(PolicyError, match="safetensors"):
+        load_policy(tmp_path / "e")
+    # wrong shapes against the config
+    export_actor(tmp_path / "f", _random_layers(rng, (OBS_DIM, 16, 12)), embodiment=PAPER_STOCK, extra={})
+    cfg = json.loads((tmp_path / "f" / "config.json").read_text())
+    cfg["architecture"]["hidden_dims"] = [32]
+    (tmp_path / "f" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(PolicyError, match="shape"):
+        load_policy(tmp_path / "f")
+    # a pickle in place of safetensors is refused, never unpickled
+    import pickle
+
+    (tmp_path / "f" / "model.safetensors").write_bytes(pickle.dumps({"x": 1}))
+    with pytest.raises(PolicyError):
+        load_policy(tmp_path / "f")
+
+
+def test_gate_flags_a_standing_policy():
+    """A zero-action policy stands: no falls, four feet down, but it does not walk, so it fails."""
+    res = ex.evaluate([lambda o: np.zeros((len(o), 12), np.float32)], [PAPER_STOCK], episodes=4, seconds=4.0)[0]
+    assert res["fall_rate"] == 0.0
+    assert min(res["duty"]) > 0.9
+    assert abs(res["distance_m"]) < 0.5 and not res["pass"]
+    assert set(res) >= {"shape", "distance_m", "fall_rate", "return", "duty", "heading_drift_deg", "pass"}
+
+
+def test_parent_choice_prefers_near_and_good():
+    def r(shape, ok, score):
+        return {"shape": shape, "pass": ok, "gate": {"score": score}, "name": str(shape)}
+
+    done = [r([0.3, 0.2, 0.2], True, 0.9), r([0.3, 0.25, 0.2], True, 0.5), r([0.3, 0.25, 0.25], False, 1.0),
+            r([0.4, 0.2, 0.2], True, 0.99)]
+    # (0.3, 0.25, 0.25): the failing exact-neighbour is skipped, two passing at distance 1 -> better score
+    assert ex.choose_parent([0.3, 0.25, 0.3], done)["shape"] == [0.3, 0.25, 0.2]
+    assert ex.choose_parent([0.3, 0.2, 0.25], done)["shape"] == [0.3, 0.2, 0.2]
+    assert ex.choose_parent([0.4, 0.2, 0.25], done)["shape"] == [0.4, 0.2, 0.2]
+    assert ex.choose_parent([0.3, 0.2, 0.2], []) is None
+
+
+def test_committed_experts_load():
+    """Every expert in the committed registry loads with safetensors and has a gate record."""
+    man = ex.load_manifest(ex.EXPERTS_DIR)
+    if not man["experts"]:
+        pytest.skip("no experts committed yet")
+    for r in man["experts"]:
+        pol = load_policy(ex.EXPERTS_DIR / r["checkpoint"])
+        assert pol.config["embodiment"] == r["shape"]
+        assert pol.act(np.zeros((1, OBS_DIM), np.float32)).shape == (1, 12)
+        assert {"distance_m", "fall_rate", "duty", "heading_drift_deg", "pass"} <= set(r["gate"])
+
+
+def test_train_grid_on_local_ray(tmp_path):
+    """The --ray path: jobs run as Ray tasks on a local single-CPU instance started here."""
+    ray = pytest.importorskip("ray")
+    try:
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+    except Exception as exc:  # pragma: no cover - depends on the machine
+        pytest.skip(f"ray cannot start here: {exc}")
+    try:
+        shapes = [PAPER_STOCK, Embodiment(0.3, 0.25, 0.2)]
+        man = ex.train_grid(shapes, tmp_path / "experts", tmp_path / "runs", workers=1, ray_address="auto",
+                            job_overrides={"root_max_steps": 6144, "child_max_steps": 6144,
+                                           "ppo": {"num_envs": 64, "num_steps_per_env": 24},
+                                           "gate_episodes": 2, "gate_seconds": 2.0},
+                            single_dir=None)
+    finally:
+        ray.shutdown()
+    names = {r["name"] for r in man["experts"]}
+    assert names == {ex.shape_name(s.to_list()) for s in shapes}
+    child = [r for r in man["experts"] if r["shape"] == [0.3, 0.25, 0.2]][0]
+    assert child["parent"] and "t0300_f0200_h0200" in child["parent"]
+    for r in man["experts"]:
+        load_policy(tmp_path / "experts" / r["checkpoint"])
+    assert json.loads((tmp_path / "experts" / "manifest.json").read_text())["experts"]

@@ -1,0 +1,344 @@
+"""eat-deploy replay: reader, damage, summary, policy check, exports, plots, republish, twin."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import lcm
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from eat_deploy.replay.reader import HEADER_SIZE, scan_log, write_log
+
+runner = CliRunner()
+
+
+def cli(*args: str):
+    from eat_deploy.cli import app
+
+    return runner.invoke(app, list(args))
+
+
+def random_policy(path: Path, seed: int = 1, scale: float = 0.05) -> Path:
+    from eat_deploy.policy.expert import export_actor
+    from sim_twin.embodiment import STOCK
+
+    rng = np.random.default_rng(seed)
+    dims = [45, 32, 12]
+    layers = [(rng.normal(0, scale, (dims[i + 1], dims[i])), rng.normal(0, scale, dims[i + 1])) for i in range(2)]
+    return export_actor(path, layers, embodiment=STOCK, extra={})
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory) -> Path:
+    return random_policy(tmp_path_factory.mktemp("pol") / "testpol")
+
+
+@pytest.fixture(scope="module")
+def run_log(tmp_path_factory, policy_dir) -> Path:
+    """A controller + twin run in one process over memq (the controller's own --log recorder)."""
+    from eat_deploy.commands.demo import build_in_process
+    from eat_deploy.policy.base import load_policy
+    from sim_twin.embodiment import STOCK
+
+    log = tmp_path_factory.mktemp("logs") / "run.lcmlog"
+    loop, ctrl, server, rec = build_in_process(load_policy(policy_dir), STOCK, seconds=1.0, log=log)
+    try:
+        loop.run()
+    finally:
+        ctrl.close()
+        server.close()
+        rec.close()
+    assert ctrl.summary()["exit_code"] == 0 and ctrl.summary()["policy_steps"] == 50
+    return log
+
+
+def eventlog(path: Path) -> list:
+    return [(e.eventnum, e.timestamp, e.channel, e.data) for e in lcm.EventLog(str(path), "r")]
+
+
+def test_reader_equals_lcm_eventlog(run_log):
+    scan = scan_log(run_log)
+    assert not scan.damaged
+    assert [(e.eventnum, e.timestamp, e.channel, e.data) for e in scan.events] == eventlog(run_log)
+
+
+def test_summary_json(run_log):
+    r = cli("replay", str(run_log), "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    counts: dict[str, int] = {}
+    for _n, _t, ch, _d in eventlog(run_log):
+        counts[ch] = counts.get(ch, 0) + 1
+    assert s["events"] == sum(counts.values()) and not s["damaged"] and s["damage_offset"] is None
+    assert {k: v["count"] for k, v in s["channels"].items()} == counts
+    assert s["channels"]["leg_control_data"]["type"] == "leg_control_data_lcmt"
+    assert s["channels"]["eat_telemetry"]["type"] == "eat_telemetry_t"
+    assert s["channels"]["spi_debug_cmd"]["type"] == "leg_control_command_lcmt"
+    assert s["duration_s"] > 0 and s["channels"]["microstrain"]["rate_hz"] > 0
+
+
+def test_check_policy_reports_zero_difference(run_log, policy_dir):
+    r = cli("replay", str(run_log), "--check-policy", "--policy", str(policy_dir), "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["commands_compared"] == 50 and s["episodes"] == 1
+    assert s["max_abs_diff"] <= 1e-6 and s["mean_abs_diff"] <= 1e-6 and len(s["per_joint_max"]) == 12
+    assert s["action_max_abs_diff"] == 0.0 and s["passed"]
+
+
+def test_check_policy_catches_another_policy(run_log, tmp_path):
+    other = random_policy(tmp_path / "other", seed=7)
+    r = cli("replay", str(run_log), "--check-policy", "--policy", str(other), "--json")
+    assert r.exit_code == 4
+    assert json.loads(r.stdout)["max_abs_diff"] > 1e-3
+
+
+def test_check_policy_sequence_model_gets_history(run_log, policy_dir):
+    """A stateful policy that echoes a running sum: only an in-order replay after reset reproduces it."""
+    from eat_deploy.policy.base import load_policy
+    from eat_deploy.replay.check_policy import check_policy
+
+    inner = load_policy(policy_dir)
+
+    class Counting:
+        name, config = "counting", inner.config
+        resets = 0
+
+        def reset(self, embodiments):
+            assert len(embodiments) == 1 and embodiments[0].torso == pytest.approx(0.30)
+            Counting.resets += 1
+
+        def act(self, obs):
+            return inner.act(obs)
+
+        def embodiment_range(self):
+            return None
+
+    res = check_policy(scan_log(run_log).events, Counting())
+    assert Counting.resets == 1 and res["max_abs_diff"] <= 1e-6
+
+
+def test_check_policy_without_telemetry_exits_5(tmp_path):
+    from calibration.twin_id import excitation, simulate_log
+    from eat_deploy.replay.twin_compare import make_twin
+
+    log = tmp_path / "twin_only.lcmlog"
+    simulate_log(log, make_twin(), excitation()[:10], seconds=0.1)
+    r = cli("replay", str(log), "--check-policy")
+    assert r.exit_code == 5 and "no policy steps" in r.output
+
+
+def test_mcap_export_reads_back_with_equal_counts(run_log, tmp_path):
+    from mcap.reader import make_reader
+
+    out = tmp_path / "run.mcap"
+    r = cli("replay", str(run_log), "--export-mcap", str(out), "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        counts: dict[str, int] = {}
+        for schema, channel, message in reader.iter_messages():
+            assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            msg = json.loads(message.data)
+            if channel.topic == "leg_control_data":
+                assert len(msg["q"]) == 12 and schema.name == "leg_control_data_lcmt"
+                assert set(json.loads(schema.data)["properties"]) == {"q", "qd", "p", "v", "tau_est"}
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert counts == {k: v["count"] for k, v in s["channels"].items()}
+    assert sum(summary.statistics.channel_message_counts.values()) == s["events"]
+
+
+def test_csv_export(run_log, tmp_path):
+    r = cli("replay", str(run_log), "--export-csv", str(tmp_path / "csv"), "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    lines = (tmp_path / "csv" / "leg_control_data.csv").read_text().splitlines()
+    assert lines[0].startswith("timestamp_us,t_s,eventnum,q_0,q_1")
+    assert len(lines) - 1 == s["channels"]["leg_control_data"]["count"]
+    assert s["csv"]["rows"] == {k: v["count"] for k, v in s["channels"].items()}
+
+
+def test_plots(run_log, tmp_path):
+    r = cli("replay", str(run_log), "--plot", str(tmp_path / "plots"))
+    assert r.exit_code == 0, r.output
+    names = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert names == sorted(["joints_FR.png", "joints_FL.png", "joints_HR.png", "joints_HL.png", "torque.png",
+                            "base_velocity.png", "timing.png"])
+    assert all((tmp_path / "plots" / n).read_bytes()[:4] == b"\x89PNG" for n in names)
+
+
+def test_republish_filter_seek_loop_and_speed(run_log):
+    from eat_deploy.replay.republish import republish, select
+
+    events = scan_log(run_log).events
+    lc = lcm.LCM("memq://")
+    got: list[tuple[str, bytes]] = []
+    lc.subscribe(".*", lambda ch, data: got.append((ch, data)))
+    chosen = select(events, "spi_.*", start_s=0.3)
+    assert chosen and all(e.channel == "spi_debug_cmd" for e in chosen)
+    assert all(e.timestamp >= events[0].timestamp + 300_000 for e in chosen)
+    res = republish(events, lc, speed=0, channel_regex="spi_.*", start_s=0.3, loops=2,
+                    on_event=lambda e: lc.handle_timeout(0))
+    while lc.handle_timeout(0) > 0:
+        pass
+    assert res["published"] == 2 * len(chosen) == len(got)
+    assert [d for _, d in got] == [e.data for e in chosen] * 2
+    # timing: the log's own time divided by the speed, on a fake clock
+    now = [0.0]
+    res = republish(events[:200], lcm.LCM("memq://"), speed=4.0, clock=lambda: now[0],
+                    sleep=lambda s: now.__setitem__(0, now[0] + s))
+    assert now[0] == pytest.approx((events[199].timestamp - events[0].timestamp) / 1e6 / 4.0, abs=1e-6)
+
+
+def test_cli_republish_to_memq(run_log):
+    r = cli("replay", str(run_log), "--republish", "--lcm-url", "memq://", "--speed", "0", "--channel",
+            "eat_telemetry", "--loop", "--loops", "3", "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["republish"]["published"] == 3 * s["channels"]["eat_telemetry"]["count"]
+
+
+def test_truncated_log_replays_its_intact_prefix(run_log, tmp_path):
+    data = run_log.read_bytes()
+    scan = scan_log(run_log)
+    cut = scan.events[1000].offset + HEADER_SIZE + 5  # inside event 1000
+    bad = tmp_path / "truncated.lcmlog"
+    bad.write_bytes(data[:cut])
+    r = cli("replay", str(bad), "--json")
+    assert r.exit_code == 3
+    s = json.loads(r.stdout)
+    assert s["damaged"] and s["damage_offset"] == scan.events[1000].offset and s["intact_events"] == 1000
+    assert "truncated" in s["damage"][0]["reason"]
+    r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "replay", str(bad), "--check-policy", "--policy",
+                        str(scan.path.parent)], capture_output=True, text=True, timeout=120)
+    assert r.returncode in (3, 5) and "Traceback" not in r.stderr
+    assert f"damaged at byte {scan.events[1000].offset}" in r.stderr and "1000 intact events" in r.stderr
+
+
+def test_fuzz_damaged_logs(run_log, tmp_path):
+    """>= 200 truncated / bit-flipped variants: no crash, every event before the damage comes back intact."""
+    from eat_deploy.replay.export import export_mcap
+    from eat_deploy.replay.republish import republish
+    from eat_deploy.replay.summary import summarise
+
+    original = scan_log(run_log).events[:600]
+    src = tmp_path / "small.lcmlog"
+    write_log(src, original)
+    data = src.read_bytes()
+    ends = [e.offset + HEADER_SIZE + len(e.channel) + len(e.data) for e in original]
+    rng = np.random.default_rng(0)
+    path = tmp_path / "fuzz.lcmlog"
+    for i in range(240):
+        buf = bytearray(data)
+        if i % 2 == 0:
+            first_bad = int(rng.integers(0, len(buf)))
+            buf = buf[:first_bad]
+        else:
+            where = np.sort(rng.integers(0, len(buf), int(rng.integers(1, 5))))
+            for w in where:
+                buf[w] ^= int(rng.integers(1, 256))
+            first_bad = int(where[0])
+        path.write_bytes(bytes(buf))
+        scan = scan_log(path)
+        intact = sum(1 for end in ends if end <= first_bad)
+        got = [(e.eventnum, e.timestamp, e.channel, e.data) for e in scan.events[:intact]]
+        assert got == [(e.eventnum, e.timestamp, e.channel, e.data) for e in original[:intact]], i
+        if i % 2 == 0 and first_bad < len(data):
+            assert (scan.damaged or first_bad in ends) and len(scan.events) == intact
+        summarise(scan)
+        if i % 20 == 0:
+            lc = lcm.LCM("memq://")
+            seen: list[bytes] = []
+            lc.subscribe(".*", lambda ch, d: seen.append(d))
+            republish(scan.events, lc, speed=0, on_event=lambda e: lc.handle_timeout(0))
+            assert seen[:intact] == [e.data for e in original[:intact]]
+            export_mcap(scan.events, tmp_path / "fuzz.mcap")
+        if i % 40 == 1:
+            r = cli("replay", str(path), "--json", "--export-mcap", str(tmp_path / "f.mcap"), "--plot",
+                    str(tmp_path / "fp"))
+            assert r.exit_code in (0, 3), r.output
+
+
+def test_not_a_log_and_missing_file(tmp_path):
+    junk = tmp_path / "junk.lcmlog"
+    junk.write_bytes(os.urandom(5000))
+    r = cli("replay", str(junk), "--json")
+    assert r.exit_code == 3 and json.loads(r.stdout)["events"] == 0
+    r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "replay", str(tmp_path / "missing.lcmlog")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no such log" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_twin_compare_on_a_twin_log_is_near_zero(tmp_path):
+    """A log made by the twin itself (stamped in simulated time): the twin reproduces it."""
+    from calibration.twin_id import excitation, simulate_log
+    from eat_deploy.replay.twin_compare import make_twin
+    from sim_twin import robot
+
+    log = tmp_path / "twin.lcmlog"
+    cmds = [(round(k * 0.02, 6), robot.DEFAULT_POSE + 0.1 * np.sin(k / 5) * np.tile([0, 1, -1], 4),
+             np.full(12, 20.0), np.full(12, 0.5)) for k in range(50)]
+    simulate_log(log, make_twin(), cmds, seconds=1.0)
+    r = cli("replay", str(log), "--twin", "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)["twin"]
+    assert s["segments"] == 2 and s["rms_rad"] < 2e-3, s
+    # a twin with other gains does not
+    params = tmp_path / "p.json"
+    params.write_text(json.dumps({"version": 1, "kp_scale": 2.0, "kd_scale": 2.0}))
+    s2 = json.loads(cli("replay", str(log), "--twin", "--twin-params", str(params), "--json").stdout)["twin"]
+    assert s2["rms_rad"] > 5 * s["rms_rad"]
+    del excitation
+
+
+# --- multi-process, over udpm inside the private namespace ------------------------------------------------
+@pytest.mark.netns
+def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir):
+    logger_log, run_log_path, twin_log = tmp_path / "logger.lcmlog", tmp_path / "run.lcmlog", tmp_path / "twin.lcmlog"
+    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(logger_log)])
+    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--seconds",
+                             "30", "--record", str(twin_log), "--lcm-url", netns_url],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)
+        run = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "run", "--policy", str(policy_dir),
+                              "--embodiment", "0.30,0.195,0.195", "--yes", "--seconds", "2", "--quiet", "--json",
+                              "--log", str(run_log_path), "--lcm-url", netns_url],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        time.sleep(0.3)
+    finally:
+        for p in (twin, logger):
+            p.terminate()
+            p.wait(10)
+    # the acceptance check: a fresh `run --log` log, re-run policy, difference <= 1e-4
+    r = cli("replay", str(run_log_path), "--check-policy", "--policy", str(policy_dir), "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["max_abs_diff"] <= 1e-4 and s["commands_compared"] >= 90
+    # the independent lcm-logger log: every channel of both processes, exports with equal counts
+    r = cli("replay", str(logger_log), "--json", "--export-mcap", str(tmp_path / "l.mcap"), "--check-policy",
+            "--policy", str(policy_dir), "--twin")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    for ch in ("leg_control_data", "state_estimator", "microstrain", "spi_debug_cmd", "eat_telemetry"):
+        assert s["channels"][ch]["count"] > 0, ch
+    assert s["channels"]["leg_control_data"]["rate_hz"] > 300
+    from eat_deploy.replay.export import read_mcap_counts
+
+    assert read_mcap_counts(tmp_path / "l.mcap") == {k: v["count"] for k, v in s["channels"].items()}
+    assert s["max_abs_diff"] <= 1e-4
+    assert np.isfinite(s["twin"]["rms_rad"])
+    print("lcm-logger log: twin error rms", s["twin"]["rms_rad"], "max", s["twin"]["max_rad"])
+    # the twin's own --record log
+    r = cli("replay", str(twin_log), "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["channels"]["spi_debug_cmd"]["count"] > 0

@@ -122,7 +122,7 @@ def excitation(seed: int = 0, period: float = 0.02) -> list[tuple[float, np.ndar
     out = []
     t = 0.0
     for duration, q, kp, kd in sched:
-        for k in range(int(round(duration / period))):
+        for k in range(int(np.ceil(duration / period - 1e-9))):
             out.append((round(t + k * period, 6), q.copy(), np.full(12, kp), np.full(12, kd)))
         t += duration
     return out

@@ -279,7 +279,9 @@ class TwinServer:
         """
         if pacing not in ("realtime", "free", "lockstep"):
             raise ValueError(f"pacing must be realtime, free or lockstep, got {pacing!r}")
-        chunk = LOCKSTEP_PERIOD
+        # real time: sleep after every controller tick so state leaves evenly every 2 ms,
+        # as on the robot (a 20 ms chunk would publish 10 states in a burst)
+        chunk = CONTROL_TICK if pacing == "realtime" else LOCKSTEP_PERIOD
         t0_wall, t0_sim = time.perf_counter(), self.twin.time
         last_report = t0_wall
         while not self.shutdown and (seconds is None or self.twin.time - t0_sim < seconds - 1e-9):

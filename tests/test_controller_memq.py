@@ -126,6 +126,7 @@ def test_stand_up_interpolates_smoothly_to_the_default_pose():
     assert server.twin.base_position[2] > 0.15
     s = ctrl.summary()
     assert s["seconds"] == pytest.approx(0.5) and s["policy_steps"] == 25 and s["safety_events"] == []
+    assert s["foreign_commands"] == 0  # our own commands, looped back by memq, are recognised
     # telemetry sequence numbers are monotonic, one per step
     seq = [t.sequence for t in wire.telemetry]
     assert seq == list(range(len(seq)))
@@ -578,3 +579,19 @@ def test_a_policy_exception_mid_run_goes_to_damping():
     loop.run()
     assert ctrl.exit_code == ExitCode.BAD_ACTION and "RuntimeError" in ctrl.events[0].detail
     assert wire.damping()
+
+
+def test_a_second_sender_on_spi_debug_cmd_is_refused_at_start_and_flagged_later():
+    from lcm_types import leg_control_command_lcmt
+
+    loop, ctrl, _, wire = make()
+    ctrl.lc.publish(COMMAND, leg_control_command_lcmt().encode())  # someone else commands the robot
+    loop.run(max_steps=5)
+    assert ctrl.exit_code == ExitCode.REFUSED and "another process" in ctrl.stop_reason
+    assert len(wire.commands) == 1  # only the foreign one: we sent nothing
+    loop, ctrl, _, wire = make(seconds=0.5)
+    run_until(loop, lambda: ctrl.mode == Mode.POLICY)
+    ctrl.lc.publish(COMMAND, leg_control_command_lcmt().encode())
+    loop.run()
+    assert ctrl.exit_code == ExitCode.OK and ctrl.summary()["foreign_commands"] == 1
+    assert make()[1].foreign_commands == 0  # our own commands coming back are not counted

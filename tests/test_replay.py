@@ -301,13 +301,29 @@ def test_twin_compare_on_a_twin_log_is_near_zero(tmp_path):
 
 
 # --- multi-process, over udpm inside the private namespace ------------------------------------------------
+def stop_group(p: subprocess.Popen) -> None:
+    """SIGINT to the process group (clean shutdown, logs closed), then SIGKILL if it lingers."""
+    import signal
+
+    try:
+        os.killpg(p.pid, signal.SIGINT)
+        p.wait(10)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(10)
+    except ProcessLookupError:
+        pass
+
+
 @pytest.mark.netns
 def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir):
     logger_log, run_log_path, twin_log = tmp_path / "logger.lcmlog", tmp_path / "run.lcmlog", tmp_path / "twin.lcmlog"
-    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(logger_log)])
+    # own sessions: the lcm-logger console script is a wrapper around the native binary, and SIGINT to the
+    # whole group makes the binary flush and close its log (a plain terminate() leaves it running)
+    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(logger_log)], start_new_session=True)
     twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--seconds",
                              "30", "--record", str(twin_log), "--lcm-url", netns_url],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         time.sleep(1.0)
         run = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "run", "--policy", str(policy_dir),
@@ -318,8 +334,7 @@ def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir)
         time.sleep(0.3)
     finally:
         for p in (twin, logger):
-            p.terminate()
-            p.wait(10)
+            stop_group(p)
     # the acceptance check: a fresh `run --log` log, re-run policy, difference <= 1e-4
     r = cli("replay", str(run_log_path), "--check-policy", "--policy", str(policy_dir), "--json")
     assert r.exit_code == 0, r.output

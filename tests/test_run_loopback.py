@@ -154,6 +154,7 @@ def test_killing_the_twin_mid_walk_gets_damping_within_60_ms(tmp_path):
     assert run.returncode == 4, (run.returncode, err)
     summary = json.loads(out)
     assert summary["exit_code"] == 4 and summary["safety_events"][0]["name"] == "stale state"
+    assert summary["foreign_commands"] == 0  # udpm loops our own commands back; they are recognised
     events = _events(log)
     gap_ms, after = _damping_gap_ms(events)  # the controller's own --log
     print(f"last state -> first damping command: {gap_ms:.1f} ms (--log)")
@@ -180,16 +181,35 @@ def test_killing_the_twin_mid_walk_gets_damping_within_60_ms(tmp_path):
     assert any(t.safety_event == 1 for t in telemetry) and telemetry[-1].mode == 5
 
 
-@pytest.mark.parametrize("shape", WALK_SHAPES, ids=lambda s: ",".join(map(str, s)))
-def test_walking_shapes_travel_forward(shape):
-    policy = _walking_policy()
-    if policy is None:
-        pytest.skip("no walking policy bundled yet (eat_deploy/policies/eat or ppo-single)")
+def _policy_for(shape: tuple[float, float, float]) -> tuple[str | None, str]:
+    """(bundled walking policy for this shape, why not): ``eat``, else ``ppo-single`` if trained on it.
+
+    The per-shape experts under ``eat_deploy/policies/experts/`` are training material for EAT, not
+    deployment policies, and are not used here.
+    """
     from eat_deploy.policy.base import load_policy
 
-    trained = load_policy(policy).config.get("embodiment")
-    if trained is not None and tuple(round(v, 3) for v in trained) != shape:
-        pytest.skip(f"bundled policy {policy!r} is a single-shape expert for {tuple(trained)}, not {shape}")
+    if "eat" in _bundled():
+        return "eat", ""
+    if "ppo-single" in _bundled():
+        trained = load_policy("ppo-single").config.get("embodiment")
+        if trained is None or tuple(round(v, 3) for v in trained) == shape:
+            return "ppo-single", ""
+        return None, f"'eat' is not bundled yet and 'ppo-single' is a single-shape expert for {tuple(trained)}"
+    return None, "no walking policy bundled yet (eat_deploy/policies/eat or ppo-single)"
+
+
+def _bundled() -> list[str]:
+    from eat_deploy.policy.base import bundled_names
+
+    return bundled_names()
+
+
+@pytest.mark.parametrize("shape", WALK_SHAPES, ids=lambda s: ",".join(map(str, s)))
+def test_walking_shapes_travel_forward(shape):
+    policy, why = _policy_for(shape)
+    if policy is None:
+        pytest.skip(why)
     e = ",".join(map(str, shape))
     twin = _twin("--embodiment", e, "--realtime", "--seconds", "40")
     try:
@@ -217,6 +237,10 @@ def test_walking_shapes_travel_forward(shape):
         _stop(twin)
     assert run.returncode == 0, run.stderr
     s = json.loads(run.stdout)
+    print(
+        f"{policy} on {shape}: {s['distance_m']:.2f} m in {s['seconds']:.1f} s, fell {s['fell']}, "
+        f"state->command p99 {s['state_to_command_p99_ms']} ms"
+    )
     assert not s["fell"] and s["safety_events"] == []
     assert s["distance_m"] >= 0.6 * WALK_SPEED * 10, s
 
@@ -236,10 +260,11 @@ def _random_expert(path: Path) -> Path:
 
 def test_lockstep_over_lcm_matches_in_process(tmp_path):
     from eat_deploy.commands.demo import build_in_process
-    from eat_deploy.policy.base import load_policy
+    from eat_deploy.policy.base import load_policy, resolve
     from sim_twin.embodiment import Embodiment
 
-    policy_dir = _random_expert(tmp_path / "rnd")
+    walking = _walking_policy()  # the bundled walking policy, else a random MLP (lively, deterministic)
+    policy_dir = resolve(walking) if walking else _random_expert(tmp_path / "rnd")
     log = tmp_path / "lockstep.lcmlog"
     seconds = "2"
     run = _cli(

@@ -187,6 +187,7 @@ def compare(
     catalogue: Annotated[Path | None, typer.Option(help="Parts catalogue.")] = None,
     results_md: Annotated[Path | None, typer.Option(
         help="Also write the 'Evolution' section of this markdown file (only between its markers).")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Where the curves PNG goes (default OUT/compare.png).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON summary object.")] = False,
 ) -> None:
     """The same optimiser with several controllers (twin, unattended): one curve per controller."""
@@ -221,7 +222,8 @@ def compare(
         curves[label] = [r["curve"] for r in runs]
         summary["controllers"][label] = runs
     out.mkdir(parents=True, exist_ok=True)
-    png = report.plot_compare(curves, out / "compare.png", title=f"Evolution on a {step_height * 100:g} cm step")
+    png = report.plot_compare(curves, plot or out / "compare.png",
+                              title=f"Evolution on a {step_height * 100:g} cm step")
     md = compare_markdown(summary, png, results_md)
     (out / "compare.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "compare.md").write_text(md)

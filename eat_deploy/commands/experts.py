@@ -556,9 +556,13 @@ def _export_from_run(run: Path, out: Path, res: dict, episodes: int = GATE_EPISO
     idx = sorted({int(k.split(".")[1]) for k in sd if k.startswith("mlp.") and k.endswith(".weight")})
     layers = [(sd[f"mlp.{i}.weight"].numpy(), sd[f"mlp.{i}.bias"].numpy()) for i in idx]
     e = Embodiment.from_sequence(res["shape"])
+    from sim_twin.env import EnvConfig, Randomization
+
+    cfg = EnvConfig()
     extra = {"training": {"algorithm": "rsl-rl-lib PPO", "ppo": PPO_SETTINGS, "steps": res["steps"],
-                          "wall_s": res["wall_s"], "parent": None, "dt": 0.005, "decimation": 4,
-                          "kp": 20.0, "kd": 0.5},
+                          "wall_s": res["wall_s"], "parent": None, "dt": cfg.dt, "decimation": cfg.decimation,
+                          "kp": cfg.kp, "kd": cfg.kd, "env": cfg.to_dict(),
+                          "randomization": Randomization().__dict__},
              "gate": res["gate"]}
     if res.get("gate") and not res["gate"].get("pass"):
         extra["note"] = "did not pass the gate within max_steps"
@@ -577,7 +581,12 @@ def _export_from_run(run: Path, out: Path, res: dict, episodes: int = GATE_EPISO
 # --------------------------------------------------------------------------------------------
 # check
 # --------------------------------------------------------------------------------------------
-def check_experts(experts_dir: Path = EXPERTS_DIR, episodes: int = GATE_EPISODES, nthread: int = 2) -> dict:
+#: seed of the check's episodes: not the training gate's (4321), so the check is an independent test
+CHECK_SEED = 2027
+
+
+def check_experts(experts_dir: Path = EXPERTS_DIR, episodes: int = GATE_EPISODES, nthread: int = 2,
+                  seed: int = CHECK_SEED) -> dict:
     from eat_deploy.policy.base import load_policy
 
     manifest = load_manifest(Path(experts_dir))
@@ -587,7 +596,7 @@ def check_experts(experts_dir: Path = EXPERTS_DIR, episodes: int = GATE_EPISODES
     for r in manifest["experts"]:
         pols.append(load_policy(Path(experts_dir) / r["checkpoint"]))
         shapes.append(r["shape"])
-    res = evaluate([p.act for p in pols], shapes, episodes=episodes, nthread=nthread)
+    res = evaluate([p.act for p in pols], shapes, episodes=episodes, nthread=nthread, seed=seed)
     for m in res:
         m.pop("score", None)
     return {"experts": res, "passed": sum(m["pass"] for m in res), "total": 27 if manifest.get("grid") ==
@@ -629,11 +638,16 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         runs: Path = typer.Option(RUNS_DIR, help="checkpoints and logs"),
         max_steps: int = typer.Option(1_500_000, help="step cap per warm-started expert"),
         root_max_steps: int = typer.Option(10_000_000, help="step cap for the from-scratch root"),
+        overwrite: bool = typer.Option(False, help="start over although OUT already holds experts"),
     ) -> None:
         """Train one expert per shape (root from scratch, the rest warm-started), gated."""
         from rich.console import Console
 
         from sim_twin.embodiment import Embodiment, parse_grid
+
+        if not resume and not overwrite and load_manifest(out)["experts"]:
+            raise UserError(f"{out} already holds {len(load_manifest(out)['experts'])} experts: "
+                            "--resume continues, --overwrite starts over")
 
         shapes = [Embodiment.parse(s) for s in shape] if shape else parse_grid(grid)
         if workers < 1:
@@ -656,11 +670,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     def check(
         experts: Path = typer.Option(EXPERTS_DIR, help="expert registry folder"),
         episodes: int = typer.Option(GATE_EPISODES),
+        seed: int = typer.Option(CHECK_SEED, help="episode seed (training's stopping gate uses 4321)"),
         as_json: bool = typer.Option(False, "--json"),
         markdown: bool = typer.Option(False, "--markdown", help="print the docs/experts.md table"),
     ) -> None:
         """Quality gate: every expert on its own shape, 20 s deterministic episodes."""
-        res = check_experts(experts, episodes)
+        res = check_experts(experts, episodes, seed=seed)
         if as_json:
             print(json.dumps(res))
             return

@@ -130,8 +130,9 @@ def print_summary(console, summary: dict) -> None:
         f"the policy  distance {summary['distance_m']:+.3f} m  speed {summary['speed_mps']:+.3f} m/s  "
         f"fell {summary['fell']}"
     )
+    loop = "steps/s (lock-step: simulated time, not real time)" if summary.get("clock") == "lockstep" else "Hz"
     console.print(
-        f"loop {summary['loop_hz']:.1f} Hz  deadline misses {summary['deadline_misses']}  inference p50/p99 "
+        f"loop {summary['loop_hz']:.1f} {loop}  deadline misses {summary['deadline_misses']}  inference p50/p99 "
         f"{summary['inference_p50_ms']}/{summary['inference_p99_ms']} ms  state->command p99 "
         f"{summary['state_to_command_p99_ms']} ms"
     )

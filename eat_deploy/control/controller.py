@@ -28,6 +28,7 @@ a ``--lockstep`` twin) and :class:`InProcessLoop` (``eat-deploy demo`` and tests
 
 from __future__ import annotations
 
+import collections
 import enum
 import gc
 import math
@@ -206,6 +207,10 @@ class Controller:
         self.recorder = recorder
         self._log = log or (lambda msg: None)
         self.state = StateStore(lc, clock)
+        #: our own spi_debug_cmd messages come back (memq, udpm loopback); anything else is a second sender
+        self._sent: collections.deque[bytes] = collections.deque(maxlen=256)
+        self.foreign_commands = 0
+        self._cmd_sub = lc.subscribe(COMMAND, self._on_command)
         self.telemetry = Telemetry(lc, getattr(policy, "name", "policy"), embodiment.as_array(), recorder)
         self.mode = Mode.WAITING
         self.exit_code: ExitCode | None = None
@@ -265,6 +270,17 @@ class Controller:
 
     def close(self) -> None:
         self.state.close()
+        if self._cmd_sub is not None:
+            self.lc.unsubscribe(self._cmd_sub)
+            self._cmd_sub = None
+
+    def _on_command(self, channel: str, data: bytes) -> None:
+        try:
+            self._sent.remove(data)  # one of ours, looped back
+        except ValueError:
+            self.foreign_commands += 1
+            if self.foreign_commands == 1:
+                self._log(f"warning: another process publishes {COMMAND} (the robot obeys whichever came last)")
 
     # --- external requests --------------------------------------------------------------------------
     @property
@@ -366,6 +382,12 @@ class Controller:
         self._step_policy(now, wall)
 
     def _step_waiting(self, now: float, fresh: safety.Check) -> None:
+        if self.foreign_commands:
+            self._refuse(
+                f"another process is already publishing {COMMAND} ({self.foreign_commands} messages); "
+                "stop it first (GUI debug panel, a second eat-deploy run); nothing was sent",
+            )
+            return
         if not fresh.ok:
             if self.elapsed(now) > self.config.wait_timeout:
                 self._refuse(f"no fresh state within {self.config.wait_timeout:g} s: {fresh.detail}", now)
@@ -472,6 +494,7 @@ class Controller:
 
     def _send_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
         data = encode_leg_control_command(_ZERO12, _ZERO12, q_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd)
+        self._sent.append(data)
         self.telemetry.publish(COMMAND, data)
         self.commands_sent += 1
 
@@ -609,6 +632,7 @@ class Controller:
             "fell": bool(self.fell),
             "seconds": round(secs, 4),
             "policy_steps": s.policy_steps,
+            "clock": "lockstep" if isinstance(self.clock, LockstepClock) else "realtime",
             "loop_hz": round(loop_hz, 3),
             "deadline_misses": s.deadline_misses,
             "skipped_periods": s.skipped_periods,
@@ -627,6 +651,7 @@ class Controller:
             "received": dict(self.state.received),
             "telemetry_messages": self.telemetry.sequence,
             "commands_sent": self.commands_sent,
+            "foreign_commands": self.foreign_commands,
             "twin_embodiment_mismatch": self.twin_embodiment_mismatch,
         }
 

@@ -135,6 +135,7 @@ def plot_compare(curves: dict[str, list[list[float]]], path: Path, cap_m: float 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.ticker import MaxNLocator
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
     for i, (name, runs) in enumerate(curves.items()):
@@ -142,10 +143,12 @@ def plot_compare(curves: dict[str, list[list[float]]], path: Path, cap_m: float 
         n = max((len(r) for r in runs), default=0)
         padded = np.array([r + [r[-1]] * (n - len(r)) if r else [0.0] * n for r in runs]) if n else np.zeros((0, 0))
         for r in padded:
-            ax.plot(range(1, n + 1), r, color=color, alpha=0.25, lw=1)
+            ax.plot(range(1, n + 1), r, color=color, alpha=0.3, lw=1, drawstyle="steps-post")
         if n:
-            ax.plot(range(1, n + 1), padded.mean(axis=0), color=color, lw=2.5, label=f"{name} (mean of {len(runs)})")
+            ax.plot(range(1, n + 1), padded.mean(axis=0), color=color, lw=2.5, drawstyle="steps-post",
+                    label=f"{name} (mean of {len(runs)} seeds)")
     ax.axhline(cap_m, color="grey", ls="--", lw=1, label=f"cap {cap_m:g} m")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("trial")
     ax.set_ylabel("best distance past the edge so far [m]")
     ax.set_ylim(-0.05, cap_m * 1.1)

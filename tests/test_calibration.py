@@ -1,0 +1,177 @@
+"""eat-deploy calibrate: morphology records, joint zero offsets, twin identification."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sim_twin import robot
+
+runner = CliRunner()
+
+
+def cli(*args: str, input: str | None = None):
+    from eat_deploy.cli import app
+
+    return runner.invoke(app, list(args), input=input)
+
+
+# --- morphology ---------------------------------------------------------------------------------------
+def test_morphology_record_from_options_is_read_by_run(tmp_path):
+    from eat_deploy.control.morphology import load_morphology
+
+    out = tmp_path / "m.json"
+    r = cli("calibrate", "morphology", "--spacers", "S10,S10", "--front-tube", "T22", "--hind-tube", "T18",
+            "--front-tibia", "0.2203", "--operator", "ada", "--no-input", "--out", str(out), "--json")
+    assert r.exit_code == 0, r.output
+    rec = json.loads(out.read_text())
+    assert rec["embodiment"] == [0.29, 0.2203, 0.18]  # 0.27 + 2 x 1 cm; measured front; catalogue hind
+    assert rec["parts"] == {"torso_spacers": ["S10", "S10"], "front_tube": "T22", "hind_tube": "T18"}
+    assert rec["measured"]["front_tibia_m"] == 0.2203 and rec["operator"] == "ada" and rec["date"]
+    e, _ = load_morphology(out)
+    assert e.to_list() == [0.29, 0.2203, 0.18]
+
+
+def test_morphology_interactive(tmp_path):
+    out = tmp_path / "m.json"
+    # spacers, hip-to-hip (measured), front tube, hind tube, front length, hind length (Enter: catalogue), operator
+    r = cli("calibrate", "morphology", "--out", str(out), input="S40\n0.391\nT20\nT20\n0.2010\n\nbob\n")
+    assert r.exit_code == 0, r.output
+    rec = json.loads(out.read_text())
+    assert rec["embodiment"] == [0.311, 0.201, 0.2]  # torso from the measured hip-to-hip through the mapping
+    assert rec["sources"] == {"torso": "measured hip-to-hip", "front_tibia": "measured",
+                              "hind_tibia": "catalogue measured_m"}
+    assert rec["operator"] == "bob" and rec["warnings"] == [] and rec["nominal"]["torso"] == 0.31
+    # a hip-to-hip that does not match the stack is recorded, with a warning
+    r = cli("calibrate", "morphology", "--spacers", "S40", "--hip-to-hip", "0.42", "--front-tube", "T20",
+            "--hind-tube", "T20", "--no-input", "--out", str(out))
+    assert r.exit_code == 0 and "should give 0.3100" in r.output
+
+
+def test_morphology_refuses_unknown_parts_and_bad_shapes(tmp_path):
+    r = cli("calibrate", "morphology", "--spacers", "S99", "--front-tube", "T20", "--hind-tube", "T20",
+            "--no-input", "--out", str(tmp_path / "x.json"))
+    assert r.exit_code != 0 and "S99" in str(r.exception)
+    assert not (tmp_path / "x.json").exists()
+
+
+# --- joint offsets -------------------------------------------------------------------------------------
+def write_pose_log(path: Path, q: np.ndarray, seconds: float = 2.0, noise: float = 0.001, moving_first: float = 0.5):
+    import lcm
+
+    from lcm_types.fast import encode_leg_control_data
+
+    rng = np.random.default_rng(0)
+    log = lcm.EventLog(str(path), "w", overwrite=True)
+    z = np.zeros(12)
+    for k in range(int(seconds / 0.002)):
+        t = k * 0.002
+        qk = q + rng.normal(0, noise, 12) + (0.3 * np.sin(10 * t) if t < moving_first else 0.0)
+        log.write_event(1_700_000_000_000_000 + int(t * 1e6), "leg_control_data",
+                        encode_leg_control_data(qk, z, z, z, z))
+    log.close()
+
+
+def test_joint_offsets_from_the_fold_pose(tmp_path):
+    from calibration.joints import apply_offsets, command_offsets, load_offsets
+
+    truth = np.random.default_rng(3).uniform(-0.05, 0.05, 12)
+    log = tmp_path / "fold.lcmlog"
+    write_pose_log(log, robot.FOLD_POSE + truth)
+    out = tmp_path / "offsets.json"
+    r = cli("calibrate", "joints", str(log), "--pose", "fold", "--out", str(out), "--json")
+    assert r.exit_code == 0, r.output
+    rec = json.loads(out.read_text())
+    assert rec["pose"] == "fold" and rec["samples"] >= 400 and rec["window_s"][0] >= 0.5
+    off = load_offsets(out)
+    np.testing.assert_allclose(off, truth, atol=3e-4)
+    q_measured = robot.DEFAULT_POSE + truth
+    np.testing.assert_allclose(apply_offsets(q_measured), robot.DEFAULT_POSE, atol=3e-4)  # last loaded
+    np.testing.assert_allclose(command_offsets(robot.DEFAULT_POSE, off), q_measured, atol=3e-4)
+
+
+def test_joint_offsets_refuse_a_moving_robot_or_a_wrong_pose(tmp_path):
+    log = tmp_path / "moving.lcmlog"
+    write_pose_log(log, robot.FOLD_POSE, moving_first=10.0)
+    r = cli("calibrate", "joints", str(log), "--out", str(tmp_path / "o.json"))
+    assert r.exit_code != 0 and "not still" in str(r.exception)
+    log2 = tmp_path / "stand.lcmlog"
+    write_pose_log(log2, robot.DEFAULT_POSE)  # standing, not folded
+    r = cli("calibrate", "joints", str(log2), "--pose", "fold", "--out", str(tmp_path / "o.json"))
+    assert r.exit_code != 0 and "fold pose" in str(r.exception)
+    r = cli("calibrate", "joints", str(log2), "--pose", "straight", "--out", str(tmp_path / "o.json"))
+    assert r.exit_code != 0
+
+
+def test_load_offsets_defaults_and_validation(tmp_path):
+    from calibration.joints import OffsetError, load_offsets
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"offsets": [0.0] * 11}))
+    with pytest.raises(OffsetError):
+        load_offsets(bad)
+    bad.write_text(json.dumps({"offsets": [0.9] + [0.0] * 11}))
+    with pytest.raises(OffsetError, match="recalibrate"):
+        load_offsets(bad)
+
+
+# --- twin identification --------------------------------------------------------------------------------
+TRUTH = dict(latency_s=0.006, gain_scale=np.tile([1.0, 1.1, 1.6], 4) * np.r_[1, 1, 1, 0.95, 1, 1, 1, 1, 1.05, 1, 1, 1],
+             damping=np.array([0.03, 0.04, 0.06]), friction=np.array([0.3, 0.25, 0.4]),
+             torque_limit=np.array([15.0, 16.0, 22.0]))
+
+
+def test_calibrate_twin_recovers_perturbed_parameters(tmp_path):
+    """A twin with known perturbed parameters (knee gain x1.6, 6 ms latency, ...) makes the log;
+    `calibrate twin` starts from the defaults and must recover them."""
+    from calibration.twin_id import TwinParams, excitation
+    from sim_twin.twin_params import load_twin_params
+
+    truth = TwinParams(**TRUTH)
+    truth_file = tmp_path / "truth.json"
+    from sim_twin.twin_params import save_twin_params
+
+    save_twin_params(truth_file, **truth.file_values())
+    log = tmp_path / "excite.lcmlog"
+    r = cli("calibrate", "excite", "--simulate", "--twin-params", str(truth_file), "--log", str(log))
+    assert r.exit_code == 0, r.output
+    assert len(excitation()) == 170 and excitation()[-1][0] == pytest.approx(3.24)
+    out = tmp_path / "fitted.json"
+    r = cli("calibrate", "twin", str(log), "--out", str(out), "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    p = s["params"]
+    assert p["latency_s"] == pytest.approx(0.006, abs=1e-9)
+    np.testing.assert_allclose(p["gain_scale"], TRUTH["gain_scale"], rtol=0.01)
+    np.testing.assert_allclose(p["torque_limit"], TRUTH["torque_limit"], rtol=0.01)
+    np.testing.assert_allclose(p["friction"], TRUTH["friction"], rtol=0.05)
+    np.testing.assert_allclose(p["damping"], TRUTH["damping"], rtol=0.10)
+    assert s["error_after"]["rms_rad"] < 0.01 * s["error_before"]["rms_rad"]
+    assert s["not_identified"] == []
+    # the file is what `eat-deploy twin --params` loads
+    kw = load_twin_params(out)
+    assert kw["latency_s"] == pytest.approx(0.006)
+    np.testing.assert_allclose(kw["actuator"].kp_scale[2], 1.6, rtol=0.01)
+    assert json.loads(out.read_text())["identification"]["error_after_rms_rad"] == s["error_after"]["rms_rad"]
+
+
+def test_replay_twin_with_the_fitted_file_matches(tmp_path):
+    """The identified file closes the loop: replay --twin --base fixed --twin-params gives ~0 error."""
+    from calibration.twin_id import TwinParams, excitation, simulate_log
+    from eat_deploy.replay.twin_compare import make_twin
+    from sim_twin.twin_params import save_twin_params
+
+    truth = TwinParams(**TRUTH)
+    log = tmp_path / "e.lcmlog"
+    simulate_log(log, make_twin(truth.twin_kwargs(), None, "fixed"), excitation()[:60], settle_s=0.5)
+    f = tmp_path / "truth.json"
+    save_twin_params(f, **truth.file_values())
+    good = json.loads(cli("replay", str(log), "--twin", "--base", "fixed", "--twin-params", str(f), "--json",
+                          "--segment", "0.25").stdout)["twin"]
+    stock = json.loads(cli("replay", str(log), "--twin", "--base", "fixed", "--json", "--segment", "0.25")
+                       .stdout)["twin"]
+    assert good["rms_rad"] < 1e-3 and stock["rms_rad"] > 10 * good["rms_rad"]

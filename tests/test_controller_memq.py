@@ -595,3 +595,20 @@ def test_a_second_sender_on_spi_debug_cmd_is_refused_at_start_and_flagged_later(
     loop.run()
     assert ctrl.exit_code == ExitCode.OK and ctrl.summary()["foreign_commands"] == 1
     assert make()[1].foreign_commands == 0  # our own commands coming back are not counted
+
+
+def test_joint_offsets_are_removed_from_state_and_added_to_commands():
+    """An encoder that reads 0.05 rad high: the controller sees the true angle, the robot gets
+    targets in its own encoder frame, so the twin (whose encoders are true) ends 0.05 rad off."""
+    offsets = np.zeros(12)
+    offsets[4] = 0.05  # FL hip
+    loop, ctrl, server, wire = make(seconds=0.3, joint_offsets=offsets)
+    loop.run()
+    assert ctrl.exit_code == ExitCode.OK, ctrl.stop_reason
+    standing = [c for c in wire.commands if np.all(c["kp_joint"] > 0)]
+    sent = standing[-1]["q_des"]
+    logged = wire.telemetry[-1].q_des
+    assert sent[4] - logged[4] == pytest.approx(0.05, abs=1e-5)
+    assert sent[3] == pytest.approx(logged[3], abs=1e-6)
+    leg_q_twin = server.twin.data.qpos[7 + 4]
+    assert ctrl.state.leg.q[4] == pytest.approx(leg_q_twin - 0.05, abs=2e-3)  # last message, <= 2 ms old

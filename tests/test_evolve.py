@@ -307,6 +307,7 @@ def test_twin_auto_killed_after_two_trials_then_resumed(tmp_path, zero_policy):
     assert len(done) == 4 and len({tuple(t["x"]) for t in done}) == 4
     assert [t["index"] for t in st["trials"]] == [1, 2, 3, 4]
     assert all(t["result_m"] == 0.0 and t["seconds"] == pytest.approx(0.3) for t in done)
+    assert len({t["policy"] for t in done}) == 1  # the weights' fingerprint is recorded with every trial
     assert (d / "convergence.png").stat().st_size > 1000 and (d / "report.md").exists()
     # a finished session started again changes nothing and says so
     again = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120, env=_env(), cwd=ROOT)
@@ -329,6 +330,14 @@ def test_compare_writes_only_its_section(tmp_path, zero_policy):
     assert text.startswith("# Results\n\n## Someone else's section\n\nkeep me\n")
     assert text.count("## Evolution") == 1 and "cmp/compare.png" in text
     assert (tmp_path / "cmp" / "compare.png").exists()
+    # inside a hand-written Evolution section the table goes before its end marker; the prose stays
+    md.write_text("# Results\n\n<!-- evolution:begin -->\n## Evolution\n\nprose\n<!-- evolution:end -->\n\n## Next\n")
+    out = subprocess.run(args, capture_output=True, text=True, timeout=180, env=_env(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    text = md.read_text()
+    assert text.startswith("# Results\n\n<!-- evolution:begin -->\n## Evolution\n\nprose\n")
+    assert text.index("evolution-compare:end") < text.index("<!-- evolution:end -->") < text.index("## Next")
+    assert text.count("## Evolution") == 1
 
 
 def test_wizard_hardware_launch_path_without_a_tty(tmp_path):

@@ -93,6 +93,28 @@ def test_check_policy_reports_zero_difference(run_log, policy_dir):
     assert s["action_max_abs_diff"] == 0.0 and s["passed"]
 
 
+def test_check_policy_with_the_bundled_policy_by_its_logged_name(tmp_path):
+    """No --policy: the name in the telemetry (a bundled policy) is loaded and re-run."""
+    from eat_deploy.commands.demo import build_in_process
+    from eat_deploy.policy.base import bundled_names, load_policy
+    from sim_twin.embodiment import STOCK
+
+    if "ppo-single" not in bundled_names():
+        pytest.skip("ppo-single is not bundled yet")
+    log = tmp_path / "bundled.lcmlog"
+    loop, ctrl, server, rec = build_in_process(load_policy("ppo-single"), STOCK, seconds=0.5, log=log)
+    try:
+        loop.run()
+    finally:
+        ctrl.close()
+        server.close()
+        rec.close()
+    r = cli("replay", str(log), "--check-policy", "--json")
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["policy"] == "ppo-single" and s["commands_compared"] == 25 and s["max_abs_diff"] <= 1e-4
+
+
 def test_check_policy_catches_another_policy(run_log, tmp_path):
     other = random_policy(tmp_path / "other", seed=7)
     r = cli("replay", str(run_log), "--check-policy", "--policy", str(other), "--json")
@@ -224,10 +246,19 @@ def test_truncated_log_replays_its_intact_prefix(run_log, tmp_path):
     assert f"damaged at byte {scan.events[1000].offset}" in r.stderr and "1000 intact events" in r.stderr
 
 
+def replay_to_memq(events) -> list[bytes]:
+    from eat_deploy.replay.republish import republish
+
+    lc = lcm.LCM("memq://")
+    seen: list[bytes] = []
+    lc.subscribe(".*", lambda ch, d: seen.append(d))
+    republish(events, lc, speed=0, on_event=lambda e: lc.handle_timeout(0))
+    return seen
+
+
 def test_fuzz_damaged_logs(run_log, tmp_path):
     """>= 200 truncated / bit-flipped variants: no crash, every event before the damage comes back intact."""
     from eat_deploy.replay.export import export_mcap
-    from eat_deploy.replay.republish import republish
     from eat_deploy.replay.summary import summarise
 
     original = scan_log(run_log).events[:600]
@@ -256,10 +287,7 @@ def test_fuzz_damaged_logs(run_log, tmp_path):
             assert (scan.damaged or first_bad in ends) and len(scan.events) == intact
         summarise(scan)
         if i % 20 == 0:
-            lc = lcm.LCM("memq://")
-            seen: list[bytes] = []
-            lc.subscribe(".*", lambda ch, d: seen.append(d))
-            republish(scan.events, lc, speed=0, on_event=lambda e: lc.handle_timeout(0))
+            seen = replay_to_memq(scan.events)
             assert seen[:intact] == [e.data for e in original[:intact]]
             export_mcap(scan.events, tmp_path / "fuzz.mcap")
         if i % 40 == 1:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import struct
 import subprocess
 import sys
@@ -103,7 +105,9 @@ def decode_with_sheet(channel: str, data: bytes) -> tuple:
 def test_acceptance_command_publishes_state_an_independent_listener_decodes(netns_url, tmp_path):
     """The issue's acceptance command, with the real lcm-logger as the independent listener."""
     log = tmp_path / "twin.lcmlog"
-    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(log)])
+    # lcm-logger is a wrapper around a native binary: give it its own process group and stop the
+    # whole group with SIGINT so the log is finished and nothing is left running
+    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(log)], start_new_session=True)
     time.sleep(0.5)
     try:
         out = subprocess.run(
@@ -112,7 +116,7 @@ def test_acceptance_command_publishes_state_an_independent_listener_decodes(netn
         assert out.returncode == 0, out.stderr
         time.sleep(0.5)
     finally:
-        logger.terminate()
+        os.killpg(logger.pid, signal.SIGINT)
         logger.wait(10)
     counts: dict[str, int] = {}
     for event in lcm.EventLog(str(log), "r"):

@@ -15,8 +15,8 @@ from eat_deploy.errors import UserError
 
 #: bundled controllers tried, in order, when a twin session gets no --controller
 DEFAULT_CONTROLLERS = ("eat", "ppo-single")
-RESULTS_BEGIN = "<!-- evolution:begin (written by eat-deploy evolve compare --results-md) -->"
-RESULTS_END = "<!-- evolution:end -->"
+#: marker tag of the block `evolve compare --results-md` owns (inside the Evolution section when there is one)
+COMPARE_TAG = "evolution-compare"
 
 
 def _console(stderr: bool):
@@ -36,6 +36,19 @@ def _default_controller() -> str:
                     "pass --controller NAME|PATH")
 
 
+def policy_fingerprint(controller: str) -> str:
+    """First 12 hex digits of the SHA-256 of the checkpoint's files (to notice a retrained policy)."""
+    import hashlib
+
+    from eat_deploy.policy.base import resolve
+
+    h = hashlib.sha256()
+    for f in sorted(p for p in resolve(controller).iterdir() if p.is_file()):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def _twin_runner(controller: str, trial: dict):
     from eat_deploy.evolve.trial import TrialSpec, run_twin_trial
     from eat_deploy.policy.base import load_policy
@@ -43,6 +56,16 @@ def _twin_runner(controller: str, trial: dict):
     policy = load_policy(controller)
     spec = TrialSpec(**trial)
     return lambda build: run_twin_trial(policy, build.embodiment, spec)
+
+
+def _check_policy(session, console) -> str:
+    """The controller's fingerprint; warns when the session's earlier trials used other weights."""
+    fp = policy_fingerprint(session.config.controller)
+    seen = {t.extra.get("policy") for t in session.trials if t.extra.get("policy")}
+    if seen and seen != {fp}:
+        console.print(f"warning: {session.config.controller} has changed since earlier trials of this session "
+                      f"(weights {', '.join(sorted(seen))} -> {fp}); results are not comparable")
+    return fp
 
 
 def _hardware_launcher(run_seconds: float | None):
@@ -150,8 +173,10 @@ def evolve(
         raise UserError("--auto needs a twin session")
     console = _console(stderr=json_out)
     runner = _twin_runner(s.config.controller, s.config.trial) if s.config.mode == "twin" else None
+    extra = {"policy": _check_policy(s, console)} if s.config.mode == "twin" else {}
     launcher = _hardware_launcher(run_seconds) if (launch_run and s.config.mode == "hardware") else None
-    outcome = Wizard(s, console, twin_runner=runner, auto=auto, hardware_launcher=launcher).run()
+    outcome = Wizard(s, console, twin_runner=runner, auto=auto, hardware_launcher=launcher,
+                     trial_extra=extra).run()
     if json_out:
         print(json.dumps(s.status()))
     if outcome == "quit":
@@ -215,7 +240,8 @@ def compare(
             s = open_session(d, twin=True, controller=name, seed=sd, iterations=iterations,
                              initial_points=initial_points, catalogue=catalogue, step_height=step_height,
                              start_distance=start_distance, max_seconds=max_seconds, repeats=repeats)
-            Wizard(s, console, twin_runner=_twin_runner(name, s.config.trial), auto=True).run()
+            Wizard(s, console, twin_runner=_twin_runner(name, s.config.trial), auto=True, quiet=True,
+                   trial_extra={"policy": _check_policy(s, console)}).run()
             st = s.status()
             runs.append({"seed": sd, "session": str(d), "best": st["best"], "curve": report.best_so_far(st),
                          "trials_to_cap": st["trials_to_cap"]})
@@ -223,12 +249,14 @@ def compare(
         summary["controllers"][label] = runs
     out.mkdir(parents=True, exist_ok=True)
     png = report.plot_compare(curves, plot or out / "compare.png",
-                              title=f"Evolution on a {step_height * 100:g} cm step")
+                              title=f"Evolution on a {step_height * 100:g} cm step"
+                              + (f" (mean of {repeats} episodes per trial)" if repeats > 1 else ""))
     md = compare_markdown(summary, png, results_md)
     (out / "compare.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "compare.md").write_text(md)
     if results_md is not None:
-        update_results_section(results_md, md)
+        has_section = results_md.exists() and "<!-- evolution:begin" in results_md.read_text()
+        update_results_section(results_md, md if has_section else "## Evolution\n\n" + md, tag=COMPARE_TAG)
     if json_out:
         print(json.dumps(summary))
     else:
@@ -282,7 +310,7 @@ def compare_markdown(summary: dict, png: Path, results_md: Path | None) -> str:
     import os
 
     rel = os.path.relpath(png, results_md.parent) if results_md is not None else png.name
-    lines = ["## Evolution", "",
+    lines = ["### Controllers under the same optimiser (`eat-deploy evolve compare`)", "",
              f"Twin rehearsal of the morphology evolution (`eat-deploy evolve compare`): step down "
              f"{summary['step_height'] * 100:g} cm, {summary['iterations']} trials per session, optimiser seeds "
              f"{', '.join(map(str, summary['seeds']))}; score = distance past the edge, capped at 1.5 m"
@@ -300,14 +328,24 @@ def compare_markdown(summary: dict, png: Path, results_md: Path | None) -> str:
     return "\n".join(lines)
 
 
-def update_results_section(path: Path, section: str) -> None:
-    """Replace the text between our markers in ``path`` (append the markers if absent); nothing else changes."""
+def update_results_section(path: Path, section: str, tag: str = "evolution") -> None:
+    """Write ``section`` between the ``tag`` markers in ``path``; nothing outside them changes.
+
+    Without those markers, a ``evolution-compare`` block goes at the end of the Evolution section
+    (before its end marker) when there is one, anything else is appended to the file.
+    """
+    import re
+
     text = path.read_text() if path.exists() else ""
-    block = f"{RESULTS_BEGIN}\n{section.rstrip()}\n{RESULTS_END}\n"
-    if RESULTS_BEGIN in text and RESULTS_END in text:
-        head, rest = text.split(RESULTS_BEGIN, 1)
-        _, tail = rest.split(RESULTS_END, 1)
-        text = head + block + tail.lstrip("\n")
+    note = " (written by eat-deploy evolve compare --results-md)" if tag == COMPARE_TAG else ""
+    block = f"<!-- {tag}:begin{note} -->\n{section.rstrip()}\n<!-- {tag}:end -->\n"
+    found = re.search(rf"<!-- {re.escape(tag)}:begin[^>]*-->.*?<!-- {re.escape(tag)}:end -->\n?", text, re.S)
+    outer = "<!-- evolution:end -->"
+    if found:
+        text = text[:found.start()] + block + text[found.end():]
+    elif tag != "evolution" and outer in text:
+        i = text.index(outer)
+        text = text[:i] + "\n" + block + text[i:]
     else:
         text = text + ("\n" if text and not text.endswith("\n") else "") + ("\n" if text else "") + block
     path.write_text(text)

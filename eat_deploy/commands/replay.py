@@ -28,7 +28,8 @@ EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAMAGED, EXIT_POLICY_DIFF, EXIT_NOTHING = 
 def replay(
     log: Annotated[Path, typer.Argument(help="LCM log (eat-deploy run --log, eat-deploy twin --record, lcm-logger).")],
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object (summary plus results).")] = False,
-    republish: Annotated[bool, typer.Option(help="Publish the log's messages on --lcm-url (as lcm-logplayer).")] = False,
+    republish: Annotated[bool, typer.Option(help="Publish the log's messages on --lcm-url (as lcm-logplayer).")]
+    = False,
     lcm_url: Annotated[str | None, typer.Option(help="LCM URL for --republish; default $LCM_DEFAULT_URL.")] = None,
     speed: Annotated[float, typer.Option(help="Republish speed factor; <= 0: as fast as possible.")] = 1.0,
     channel: Annotated[str | None, typer.Option(help="Republish only channels fully matching this regex.")] = None,
@@ -128,6 +129,8 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
 
         try:
             res = do_check(events, policy, tolerance)
+        except UserError as exc:  # the policy named in the telemetry cannot be loaded here
+            raise UserError(f"{exc}; pass --policy NAME|PATH to choose the policy to re-run") from None
         except NothingToCompare as exc:
             out["check_policy_error"] = str(exc)
             console.print(f"[bold red]check-policy:[/] {exc}")
@@ -185,8 +188,21 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
 
     out["exit_code"] = code
     if json_out:
-        print(json.dumps(out, default=_json_default), flush=True)
+        print(json.dumps(_finite(out), default=_json_default, allow_nan=False), flush=True)
     return code
+
+
+def _finite(v):
+    """Non-finite floats become null (strict JSON)."""
+    import math
+
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    return v
 
 
 def _embodiment(text: str | None, events):

@@ -190,6 +190,11 @@ def run(
             "root or CAP_SYS_NICE). 0: normal scheduling."
         ),
     ] = 0,
+    joint_offsets: Annotated[
+        Path | None,
+        typer.Option(help="Joint zero offsets from `eat-deploy calibrate joints` (default: "
+                     "calibration/data/joint_offsets.json if present, else none)."),
+    ] = None,
 ) -> None:
     """Run a policy on the Mini Cheetah (or its twin) over LCM: stand up, wait for go, walk, damp."""
     import time
@@ -219,8 +224,15 @@ def run(
         console.print(f"[yellow]{warning}[/]")
     lc, url = open_lcm(lcm_url)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
+    from calibration.joints import OffsetError, describe, load_offsets
+
+    try:
+        offsets = load_offsets(joint_offsets)
+    except OffsetError as exc:
+        raise UserError(f"refusing to start: {exc}", exit_code=ExitCode.REFUSED) from None
     config = ControllerConfig(
-        seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation
+        seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation,
+        joint_offsets=offsets if offsets.any() else None,
     )
     if lockstep:
         config.inference_limit_s = None  # simulated time waits for the policy
@@ -231,6 +243,7 @@ def run(
             f"run: policy {ctrl.telemetry.policy!r}, embodiment {e}, LCM {url or 'default'}"
             + (", lock-step" if lockstep else "")
         )
+        console.print(describe(offsets))
     problem = set_realtime_priority(rt_priority)
     if problem:
         console.print(f"[yellow]warning: {problem}; running at normal priority[/]")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 from pathlib import Path
 from typing import Annotated
 
@@ -94,6 +95,10 @@ def twin(
             _inner(srv, elapsed)
             viewer_handle.sync()
 
+    def on_sigterm(signum, frame):  # finish the --record log cleanly when killed politely
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         server.run(seconds=seconds, pacing=pacing, on_tick=status)
     except KeyboardInterrupt:

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import lcm
 import numpy as np
 
+from calibration.joints import command_offsets
 from eat_deploy.control import safety
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS, StateStore
@@ -127,6 +128,8 @@ class ControllerConfig:
     allow_extrapolation: bool = False
     #: one policy call longer than this trips (None: unchecked; lock-step and in-process runs)
     inference_limit_s: float | None = safety.INFERENCE_LIMIT_S
+    #: joint zero offsets [rad] from ``eat-deploy calibrate joints`` (measured - true); None: zeros
+    joint_offsets: np.ndarray | None = None
 
 
 @dataclass
@@ -206,7 +209,7 @@ class Controller:
         self.clock = clock
         self.recorder = recorder
         self._log = log or (lambda msg: None)
-        self.state = StateStore(lc, clock)
+        self.state = StateStore(lc, clock, joint_offsets=self.config.joint_offsets)
         #: our own spi_debug_cmd messages come back (memq, udpm loopback); anything else is a second sender
         self._sent: collections.deque[bytes] = collections.deque(maxlen=256)
         self.foreign_commands = 0
@@ -493,7 +496,8 @@ class Controller:
         )
 
     def _send_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
-        data = encode_leg_control_command(_ZERO12, _ZERO12, q_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd)
+        q_wire = command_offsets(q_des, self.config.joint_offsets) if self.config.joint_offsets is not None else q_des
+        data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd)
         self._sent.append(data)
         self.telemetry.publish(COMMAND, data)
         self.commands_sent += 1

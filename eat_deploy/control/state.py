@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import lcm
 import numpy as np
 
+from calibration.joints import apply_offsets
 from lcm_types import eat_twin_status_t, gamepad_lcmt
 from lcm_types.fast import decode_leg_control_data, decode_state_estimator
 
@@ -83,8 +84,11 @@ class StateStore:
         lc: lcm.LCM,
         clock: Callable[[], float] = time.monotonic,
         on_message: Callable[[str, bytes], None] | None = None,
+        joint_offsets: np.ndarray | None = None,
     ) -> None:
         self.lc = lc
+        #: encoder zero offsets (measured - true), removed from every q before anyone sees it
+        self.joint_offsets = joint_offsets
         self.clock = clock
         self.leg: LegData | None = None
         self.estimate: Estimate | None = None
@@ -128,8 +132,11 @@ class StateStore:
             return self._bad(channel)
         self.received[channel] += 1
         self.leg_sequence += 1
+        q = m["q"].astype(np.float64)
+        if self.joint_offsets is not None:
+            q = apply_offsets(q, self.joint_offsets)
         self.leg = LegData(
-            m["q"].astype(np.float64),
+            q,
             m["qd"].astype(np.float64),
             m["tau_est"].astype(np.float64),
             now,

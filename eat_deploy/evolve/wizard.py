@@ -32,8 +32,11 @@ class Quit(Exception):
 class Wizard:
     def __init__(self, session: Session, console: Console, *, twin_runner: TwinRunner | None = None,
                  auto: bool = False, ask: Callable[[str], str] | None = None,
-                 hardware_launcher: Callable[[Session, Build, int], dict | None] | None = None) -> None:
+                 hardware_launcher: Callable[[Session, Build, int], dict | None] | None = None,
+                 quiet: bool = False, trial_extra: dict | None = None) -> None:
         self.s = session
+        self.trial_extra = dict(trial_extra or {})  # recorded with every twin result (e.g. the policy's hash)
+        self.quiet = quiet  # one line per trial, no tables (evolve compare)
         self.c = console
         self.twin_runner = twin_runner
         self.auto = auto
@@ -57,9 +60,10 @@ class Wizard:
 
     def show_progress(self) -> None:
         st = self.s.status()
-        if st["trials"]:
+        if st["trials"] and not self.quiet:
             self.c.print(report.trials_table(st))
-        self.c.print(report.best_line(st))
+        if not self.quiet:
+            self.c.print(report.best_line(st))
         if any(t["status"] in ("done", "failed") for t in st["trials"]):
             report.plot_convergence(st, self.s.dir / report.PLOT_NAME, self.s.config.cap_m)
 
@@ -82,7 +86,8 @@ class Wizard:
                      f"budget {s.config.iterations} trials, seed {s.config.seed})")
         if s.trials:
             self.c.print(f"resuming: {len(s.trials)} trial(s) in the journal")
-            self.show_progress()
+            if not s.finished:
+                self.show_progress()
         try:
             while not s.finished:
                 self.generation()
@@ -99,10 +104,11 @@ class Wizard:
         report.plot_convergence(st, s.dir / report.PLOT_NAME, s.config.cap_m)
         path = report.write_report(st, s.dir)
         reason = {"cap": "a trial walked through (the cap)", "budget": "trial budget reached"}.get(st["stop_reason"])
-        self.c.print(report.trials_table(st))
+        if not self.quiet:
+            self.c.print(report.trials_table(st))
         cap = (f" The cap was first reached at trial {st['trials_to_cap']} of the budget."
                if st["trials_to_cap"] and st["stop_reason"] != "cap" else "")
-        self.c.print(f"finished: {reason}. {report.best_line(st)}{cap}")
+        self.c.print(f"finished: {reason}. {report.best_line(st)}.{cap}")
         self.c.print(f"report: {path}")
         return "finished"
 
@@ -113,7 +119,8 @@ class Wizard:
         if resumed:
             self.c.print(f"trial {index} was built ({report.parts_label(build.parts())}) but has no result yet")
         else:
-            self.c.print(self.build_sheet(build, index))
+            if not self.quiet:
+                self.c.print(self.build_sheet(build, index))
             if not self.auto:
                 prompt = ("Run it in the twin? y run / e other parts / s skip / u undo / q quit > "
                           if s.config.mode == "twin" else
@@ -166,7 +173,7 @@ class Wizard:
                 s.note_rerun("resumed: the interrupted twin trial runs again")
             self.c.print(f"trial {index}: twin running embodiment {build.embodiment} ...")
             out = self.twin_runner(build)
-            extra = {"fell": out.fell, "seconds": out.seconds, "max_x_m": out.max_x_m}
+            extra = {"fell": out.fell, "seconds": out.seconds, "max_x_m": out.max_x_m, **self.trial_extra}
             if out.episodes:
                 extra["episodes"] = out.episodes
             s.record_result(out.status, out.result_m, out.walked_through, out.reason, extra=extra)

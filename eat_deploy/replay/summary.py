@@ -34,6 +34,8 @@ def type_name(data: bytes) -> str:
     cls = type_of(data)
     if cls is not None:
         return cls.__name__
+    if bytes(data[:13]) == b"lcm self test":  # udpm's start-up self test (LCM_SELF_TEST channel)
+        return "LCM self-test"
     return f"unknown 0x{bytes(data[:8]).hex()}" if len(data) >= 8 else "unknown (shorter than a fingerprint)"
 
 
@@ -71,8 +73,9 @@ def summarise(scan: LogScan, check_decode: bool = True) -> dict:
             limit = max(GAP_FACTOR * float(np.median(dt)), GAP_MIN_MS)
             idx = np.flatnonzero(dt > limit)
             n_gaps = len(idx)
+            first = evs[0].timestamp - scan.events[0].timestamp
             for i in idx[:MAX_LISTED_GAPS]:
-                all_gaps.append({"channel": name, "at_s": round((t[i] + evs[0].timestamp - scan.events[0].timestamp) / 1e6, 6),
+                all_gaps.append({"channel": name, "at_s": round((t[i] + first) / 1e6, 6),
                                  "gap_ms": round(float(dt[i]), 3)})
         if len(types) == 1:
             tname = next(iter(types))

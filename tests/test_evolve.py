@@ -420,3 +420,44 @@ def test_one_writer_per_session(tmp_path):
     assert Session(d, readonly=True).status()["trials"] == []  # --status still reads
     s._lock_file.close()
     Session(d, lock=True)
+
+
+@pytest.mark.netns
+@pytest.mark.timeout(240)
+def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_url):
+    """The real TTY path of --launch-run: the wizard starts `eat-deploy run` (here against the twin over udpm,
+    inside the private namespace), the operator gives go with Enter, then types the result."""
+    import pexpect
+
+    from eat_deploy.policy.base import bundled_names
+
+    if "ppo-single" not in bundled_names():
+        pytest.skip("needs the bundled ppo-single policy")
+    d = tmp_path / "hw"
+    env = dict(_env(), LCM_DEFAULT_URL=netns_url)
+    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--embodiment", "0.32,0.23,0.24",
+                             "--seconds", "90"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        child = pexpect.spawn(CLI[0], CLI[1:] + ["--session", str(d), "--iterations", "1", "--seed", "0",
+                                                "--controller", "ppo-single", "--launch-run", "--run-seconds", "2"],
+                              encoding="utf-8", dimensions=(40, 120), env=env, cwd=str(ROOT), timeout=90)
+        child.expect(BUILD)  # seed 0 suggests (0.32, 0.23, 0.24) first, the twin's shape
+        child.sendline("y")
+        child.expect("start eat-deploy run")
+        child.sendline("y")
+        child.expect("press Enter")
+        child.sendline("")
+        child.expect(r"eat-deploy run: exit 0, odometry distance")
+        child.expect("result of trial 1")
+        child.sendline("0.61")
+        child.expect("finished")
+        child.expect(pexpect.EOF)
+    finally:
+        twin.terminate()
+        twin.wait(30)
+    t = Session(d, readonly=True).status()["trials"][0]
+    assert t["embodiment"] == [0.32, 0.23, 0.24] and t["result_m"] == 0.61
+    assert t["run"]["exit_code"] == 0 and t["run"]["embodiment"] == [0.32, 0.23, 0.24]
+    assert json.loads((d / "trials" / "001" / "morphology.json").read_text())["parts"]["FR"] == "T23"
+    assert (d / "trials" / "001" / "run.lcm").stat().st_size > 0

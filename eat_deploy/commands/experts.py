@@ -373,8 +373,9 @@ def _distance(a, b) -> float:
     return abs(a[0] - b[0]) / 0.1 + abs(a[1] - b[1]) / 0.05 + abs(a[2] - b[2]) / 0.05
 
 
-def choose_parent(shape, finished: list[dict]) -> dict | None:
+def choose_parent(shape, finished: list[dict], exclude: tuple = ()) -> dict | None:
     """Nearest finished expert that passed the gate; ties broken by gait quality."""
+    finished = [r for r in finished if r.get("run_dir") not in exclude and r["shape"] != shape] or finished
     ok = [r for r in finished if r["pass"]] or finished
     if not ok:
         return None
@@ -440,7 +441,7 @@ class _RayPool:
 def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, workers: int = 2,
                resume: bool = False, ray_address: str | None = None, job_overrides: dict | None = None,
                grid_name: str = "custom", status_file: Path | None = None, progress=None,
-               single_dir: Path | None = SINGLE_DIR) -> dict:
+               single_dir: Path | None = SINGLE_DIR, retry_failed: bool = False) -> dict:
     """Train every shape: root from scratch (raced over ``workers`` seeds), the rest warm-started."""
     from sim_twin.embodiment import PAPER_STOCK
 
@@ -454,6 +455,11 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
                 shutil.rmtree(p)
     manifest.update(grid=grid_name, obs_layout="sim_twin.policy_io v1")
     finished = {r["name"]: r for r in manifest["experts"]}
+    retry: dict = {}
+    if retry_failed:  # failed experts get one fresh try from another parent
+        for r in list(finished.values()):
+            if not r["pass"] and r["shape"] in [s.to_list() for s in shapes]:
+                retry[r["name"]] = finished.pop(r["name"])
     todo = [s.to_list() for s in shapes if shape_name(s.to_list()) not in finished]
     overrides = dict(job_overrides or {})
     base = {"run_dir": str(run_dir), "out_dir": str(out_dir), **overrides}
@@ -481,7 +487,7 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
         for r in manifest["experts"]:
             r["checkpoint"] = r["name"] + "/"
         manifest["total_wall_s"] = round(time.time() - t0, 1)
-        manifest["total_steps"] = int(sum(r["steps"] for r in finished.values()))
+        manifest["total_steps"] = int(sum(r.get("steps_both_tries", r["steps"]) for r in finished.values()))
         write_manifest(out_dir, manifest)
         is_stock = res["shape"] == PAPER_STOCK.to_list()
         if single_dir is not None and is_stock and (out_dir / res["name"]).is_dir():
@@ -526,15 +532,30 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
                 done_list = list(finished.values())
                 todo.sort(key=lambda s: min((_distance(s, r["shape"]) for r in done_list), default=0))
                 shape = todo.pop(0)
-                par = choose_parent(shape, done_list)
-                job = {**base, "shape": shape, "name": shape_name(shape), "seed": 0, "resume": resume,
+                old = retry.get(shape_name(shape))
+                par = choose_parent(shape, done_list, exclude=(old.get("parent"),) if old else ())
+                job = {**base, "shape": shape, "name": shape_name(shape), "seed": 0,
+                       "resume": resume and not old, "suffix": "_retry" if old else "",
                        "parent": par["run_dir"] if par else None,
                        "max_steps": overrides.get("child_max_steps", 1_500_000),
                        "screen_every": overrides.get("child_screen_every", 5)}
+                if old:  # a retry exports beside the registry; it replaces the first try only if better
+                    job["out_dir"] = str(run_dir / "retry_exports")
                 running[pool.submit(job)] = job
                 status("children")
             for f, res in pool.wait(list(running)):
                 running.pop(f)
+                old = retry.get(res["name"])
+                if old is not None:
+                    res["previous_try"] = {k: old[k] for k in ("steps", "wall_s", "parent", "gate")}
+                    new_dir = run_dir / "retry_exports" / res["name"]
+                    if not res["pass"] and old["gate"]["score"] >= res["gate"]["score"]:
+                        res = {**old, "retried": {k: res[k] for k in ("steps", "wall_s", "parent", "gate")}}
+                        shutil.rmtree(new_dir, ignore_errors=True)
+                    else:
+                        shutil.rmtree(out_dir / res["name"], ignore_errors=True)
+                        shutil.move(str(new_dir), str(out_dir / res["name"]))
+                    res["steps_both_tries"] = old["steps"] + (res.get("retried") or res)["steps"]
                 record(res)
                 status("children")
         status("done")
@@ -560,7 +581,8 @@ def _export_from_run(run: Path, out: Path, res: dict, episodes: int = GATE_EPISO
 
     cfg = EnvConfig()
     extra = {"training": {"algorithm": "rsl-rl-lib PPO", "ppo": PPO_SETTINGS, "steps": res["steps"],
-                          "wall_s": res["wall_s"], "parent": None, "dt": cfg.dt, "decimation": cfg.decimation,
+                          "wall_s": res["wall_s"], "parent": res.get("parent"), "dt": cfg.dt,
+                          "decimation": cfg.decimation,
                           "kp": cfg.kp, "kd": cfg.kd, "env": cfg.to_dict(),
                           "randomization": Randomization().__dict__},
              "gate": res["gate"]}
@@ -639,6 +661,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         max_steps: int = typer.Option(1_500_000, help="step cap per warm-started expert"),
         root_max_steps: int = typer.Option(10_000_000, help="step cap for the from-scratch root"),
         overwrite: bool = typer.Option(False, help="start over although OUT already holds experts"),
+        retry_failed: bool = typer.Option(False, help="with --resume: one more try for experts that failed "
+                                          "the gate, from another parent"),
     ) -> None:
         """Train one expert per shape (root from scratch, the rest warm-started), gated."""
         from rich.console import Console
@@ -661,7 +685,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         man = train_grid(shapes, out, runs, workers, resume, ray,
                          {"child_max_steps": max_steps, "root_max_steps": root_max_steps},
-                         grid_name=grid if not shape else "custom", progress=progress)
+                         grid_name=grid if not shape else "custom", progress=progress,
+                         retry_failed=retry_failed)
         npass = sum(r["pass"] for r in man["experts"])
         console.print(f"[bold]{npass}/{len(man['experts'])} experts pass the "
                       f"gate; {man.get('total_wall_s', 0):.0f} s wall-clock[/]")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.parts import Catalogue, CatalogueError, load_catalogue, parse_catalogue
+from calibration.parts import CatalogueError, load_catalogue, parse_catalogue
 from eat_deploy.errors import UserError
 from eat_deploy.evolve.journal import JOURNAL_NAME, Journal, atomic_write, read_events
 from eat_deploy.evolve.optimizer import DEFAULT_INITIAL_POINTS, Build, SearchSpace, make_optimizer, to_point
@@ -497,6 +497,3 @@ def _raw_catalogue(path: Path | None) -> dict:
     except (OSError, json.JSONDecodeError) as exc:  # pragma: no cover - load_catalogue checked it
         raise CatalogueError(str(exc)) from None
 
-
-def catalogue_of(session: Session) -> Catalogue:
-    return session.catalogue

@@ -15,7 +15,6 @@ from rich.console import Console
 from rich.table import Table
 
 from calibration.parts import CatalogueError
-from eat_deploy.errors import UserError
 from eat_deploy.evolve import inputs, report
 from eat_deploy.evolve.optimizer import Build
 from eat_deploy.evolve.session import Session
@@ -229,4 +228,4 @@ def write_trial_files(session: Session, build: Build, index: int) -> tuple[Path,
     return morph, d / "run.lcm"
 
 
-__all__ = ["Quit", "UserError", "Wizard", "write_trial_files"]
+__all__ = ["Quit", "Wizard", "morphology_record", "write_trial_files"]

@@ -54,6 +54,9 @@ REWARD_SCALES = {
     # project addition (not legged_gym): squared heading error against the start heading, the
     # reward-side analogue of legged_gym's heading-command mode; the gate bounds heading drift
     "heading": -1.0,
+    # optional, off by default (the committed experts were trained without it): squared
+    # horizontal speed of feet in contact, against the shuffling gait (docs/experts.md)
+    "feet_slip": 0.0,
 }
 #: URDF joint ranges (abad, hip, knee) [rad], for the dof_pos_limits term
 JOINT_RANGE = np.array([1.6, 2.6, 2.6] * robot.NUM_LEGS)
@@ -146,6 +149,13 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     ], axis=-1).reshape(-1, 3, 3)
 
 
+def _check_torque_actuators(m: mujoco.MjModel) -> None:
+    """The env writes joint torques into ctrl: the builder's actuators must pass ctrl through."""
+    if not (np.all(m.actuator_gainprm[:, 0] == 1.0) and np.all(m.actuator_biasprm[:, :3] == 0.0)):
+        raise RuntimeError("sim_twin.model actuators are no longer plain torque motors (gain 1, no bias); "
+                           "LeggedEnv applies joint_torque through ctrl and would be wrong")
+
+
 def yaw_of(q: np.ndarray) -> np.ndarray:
     """Yaw angle of (N, 4) w, x, y, z quaternions [rad]."""
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -210,6 +220,7 @@ class LeggedEnv:
         self.last_actions = np.zeros((n, ACT_DIM))
         self.last_qd = np.zeros((n, ACT_DIM))
         self.feet_air_time = np.zeros((n, 4))
+        self.last_feet_xy = np.full((n, 4, 2), np.nan)
         self.last_contacts = np.zeros((n, 4), dtype=bool)
         self.contacts = np.zeros((n, 4), dtype=bool)
         self.episode_length = np.zeros(n, dtype=np.int64)
@@ -233,6 +244,7 @@ class LeggedEnv:
         for i, e in enumerate(self.embodiments):
             if e not in cache:
                 cache[e] = build_model(e, FLAT, self.cfg.dt)
+                _check_torque_actuators(cache[e])
             m = copy.copy(cache[e])
             floor = m.geom("floor").id
             m.geom_friction[floor, 0] = fric[i]
@@ -262,6 +274,7 @@ class LeggedEnv:
         self.last_actions[ids] = 0.0
         self.last_qd[ids] = 0.0
         self.feet_air_time[ids] = 0.0
+        self.last_feet_xy[ids] = np.nan
         self.last_contacts[ids] = False
         self.episode_length[ids] = 0
         for v in self.episode_sums.values():
@@ -369,6 +382,10 @@ class LeggedEnv:
             "base_height": (s["pos"][:, 2] - self.height_target) ** 2,
             "heading": yaw_of(s["quat"]) ** 2,  # resets start at yaw 0
         }
+        feet_xy = self.geom_xpos[:, self._feet, :2]
+        slip = np.sum((feet_xy - self.last_feet_xy) ** 2, axis=2) / cfg.policy_dt**2
+        terms["feet_slip"] = np.sum(np.nan_to_num(slip) * self.contacts, axis=1)
+        self.last_feet_xy = feet_xy.copy()
         lim = cfg.soft_dof_pos_limit * JOINT_RANGE
         q = s["q"]
         terms["dof_pos_limits"] = np.sum(np.clip(q - lim, 0, None) + np.clip(-lim - q, 0, None), axis=1)

@@ -102,6 +102,19 @@ def test_heading_term():
     assert env.reward_terms(env.base_state())["heading"] == pytest.approx(9.0)
 
 
+def test_feet_slip_term():
+    """Squared horizontal speed of the feet in contact (off by default, scale 0)."""
+    env = _one_env()
+    env.step(np.zeros((1, 12)))
+    fake = np.array(env.geom_xpos)
+    fake[0, env._feet[0], 0] += 0.01  # 1 cm in one 20 ms policy step: 0.5 m/s
+    fake[0, env._feet[1], 1] += 0.01  # moves too, but is in the air
+    env.geom_xpos = fake
+    env.contacts = np.array([[True, False, True, True]])
+    assert env.reward_terms(env.base_state())["feet_slip"] == pytest.approx(0.25)
+    assert "feet_slip" not in env.scales
+
+
 def test_base_height_target_follows_the_legs():
     assert base_height_target(PAPER_STOCK) == pytest.approx(0.29)
     tall = Embodiment(0.3, 0.3, 0.3)

@@ -20,7 +20,11 @@ def _random_layers(rng, dims=(OBS_DIM, 128, 64, 32, 12), scale=0.1):
 
 
 def test_short_ppo_run_increases_return(tmp_path):
-    """30 rsl-rl PPO iterations (46k steps) from scratch raise the mean per-step reward."""
+    """30 rsl-rl PPO iterations (46k steps) from scratch raise the mean per-step reward.
+
+    Tracking terms only (legged_gym sigma 0.25): with the full reward almost every reward of a
+    random policy is clipped to 0 and the return stays flat for the first ~100 k steps.
+    """
     import torch
     from rsl_rl.algorithms import PPO
 
@@ -28,7 +32,8 @@ def test_short_ppo_run_increases_return(tmp_path):
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    env = LeggedEnv(PAPER_STOCK, 64, cfg=EnvConfig(nthread=2), seed=0)
+    scales = {"tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5}
+    env = LeggedEnv(PAPER_STOCK, 64, cfg=EnvConfig(nthread=2, tracking_sigma=0.25, reward_scales=scales), seed=0)
     venv = ex.make_vec_env(env)
     alg = PPO.construct_algorithm(venv.get_observations(), venv, ex.rsl_cfg(), "cpu")
     obs = venv.get_observations()

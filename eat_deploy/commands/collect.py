@@ -108,10 +108,13 @@ def collect(experts_dir: Path, shapes_spec: str, trajectories: int, out: Path, *
             if batch and progress is not None:
                 progress(int(trajectories * len(shapes) - remaining.sum()), trajectories * len(shapes))
     counts = writer.counts(len(shapes))
+    stored = int(writer.h5["observations"].shape[0])
+    falls = int(writer.h5["terminals"][...].sum())
     writer.close(complete=bool(np.all(counts >= trajectories)))
     wall = time.time() - t0
-    return {"out": str(out), "shapes": len(shapes), "trajectories": counts.tolist(), "steps": steps_done,
-            "wall_s": round(wall, 1), "steps_per_s": round(steps_done / max(wall, 1e-9))}
+    return {"out": str(out), "shapes": len(shapes), "trajectories": counts.tolist(), "stored_steps": stored,
+            "fallen_trajectories": falls, "env_steps_this_run": steps_done, "wall_s": round(wall, 1),
+            "env_steps_per_s": round(steps_done / max(wall, 1e-9))}
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -241,7 +241,8 @@ def train_one(job: dict) -> dict:
     run_dir = Path(job["run_dir"]) / (name + job.get("suffix", ""))
     run_dir.mkdir(parents=True, exist_ok=True)
     settings = {**PPO_SETTINGS, **job.get("ppo", {})}
-    cfg = EnvConfig(dt=job.get("dt", 0.005), decimation=job.get("decimation", 4), nthread=1)
+    scales = {**EnvConfig().reward_scales, **job.get("reward_scales", {})}
+    cfg = EnvConfig(dt=job.get("dt", 0.005), decimation=job.get("decimation", 4), nthread=1, reward_scales=scales)
     env = LeggedEnv(e, settings["num_envs"], cfg=cfg, rand=Randomization(), seed=job.get("seed", 0))
     rng = np.random.default_rng(job.get("seed", 0))
     env.episode_length[:] = rng.integers(0, env.max_episode_length, env.num_envs)
@@ -316,7 +317,8 @@ def train_one(job: dict) -> dict:
                 print(f"  gate {json.dumps(gate)}", file=log, flush=True)
                 if best is None or gate["score"] > best[0]["score"]:
                     best = (gate, actor_layers(alg), steps)
-                if gate["pass"]:
+                margin = float(job.get("gate_margin", 1.0))
+                if gate["pass"] and gate["distance_m"] >= margin * GATE_DISTANCE_FRACTION * FORWARD_SPEED() * gate_s:
                     passed = True
             alg.train_mode()
             save()
@@ -441,7 +443,9 @@ class _RayPool:
 def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, workers: int = 2,
                resume: bool = False, ray_address: str | None = None, job_overrides: dict | None = None,
                grid_name: str = "custom", status_file: Path | None = None, progress=None,
-               single_dir: Path | None = SINGLE_DIR, retry_failed: bool = False) -> dict:
+               single_dir: Path | None = SINGLE_DIR, retry_failed: bool = False,
+               refine: list | None = None, refine_steps: int = 300_000, refine_margin: float = 1.05,
+               retry_shapes: list | None = None) -> dict:
     """Train every shape: root from scratch (raced over ``workers`` seeds), the rest warm-started."""
     from sim_twin.embodiment import PAPER_STOCK
 
@@ -453,14 +457,27 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
         for p in run_dir.iterdir():
             if p.is_dir():
                 shutil.rmtree(p)
-    manifest.update(grid=grid_name, obs_layout="sim_twin.policy_io v1")
+    if not (resume and grid_name == "custom" and manifest.get("grid")):  # --shape keeps the registry's grid
+        manifest["grid"] = grid_name
+    manifest["obs_layout"] = "sim_twin.policy_io v1"
     finished = {r["name"]: r for r in manifest["experts"]}
     retry: dict = {}
     if retry_failed:  # failed experts get one fresh try from another parent
         for r in list(finished.values()):
             if not r["pass"] and r["shape"] in [s.to_list() for s in shapes]:
                 retry[r["name"]] = finished.pop(r["name"])
+    for e in retry_shapes or []:  # a fresh try from another parent, even for an expert that passed
+        name = shape_name(e.to_list())
+        if name in finished:
+            retry[name] = finished.pop(name)
+    refining: dict = {}
+    for e in refine or []:  # continue an expert from its own checkpoint until it passes with a margin
+        name = shape_name(e.to_list())
+        if name not in finished:
+            raise UserError(f"--refine {e}: no finished expert {name} in {out_dir}")
+        refining[name] = retry[name] = finished.pop(name)
     todo = [s.to_list() for s in shapes if shape_name(s.to_list()) not in finished]
+    todo += [r["shape"] for r in refining.values() if r["shape"] not in todo]
     overrides = dict(job_overrides or {})
     base = {"run_dir": str(run_dir), "out_dir": str(out_dir), **overrides}
     pool = _RayPool(ray_address) if ray_address else _LocalPool(workers)
@@ -539,6 +556,11 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
                        "parent": par["run_dir"] if par else None,
                        "max_steps": overrides.get("child_max_steps", 1_500_000),
                        "screen_every": overrides.get("child_screen_every", 5)}
+                if shape_name(shape) in refining:
+                    r0 = refining[shape_name(shape)]
+                    job.update(resume=True, suffix=Path(r0["run_dir"]).name[len(r0["name"]):],
+                               parent=r0.get("parent"), gate_margin=refine_margin,
+                               max_steps=_ckpt_steps(Path(r0["run_dir"])) + refine_steps)
                 if old:  # a retry exports beside the registry; it replaces the first try only if better
                     job["out_dir"] = str(run_dir / "retry_exports")
                 running[pool.submit(job)] = job
@@ -549,19 +571,34 @@ def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, wo
                 if old is not None:
                     res["previous_try"] = {k: old[k] for k in ("steps", "wall_s", "parent", "gate")}
                     new_dir = run_dir / "retry_exports" / res["name"]
+                    if res["name"] in refining:  # the refined run continued the same run: count new steps
+                        res["steps"] = max(res["steps"] - _ckpt_steps_at(old), 0) + old["steps"]
+                        res["refined"] = True
                     if not res["pass"] and old["gate"]["score"] >= res["gate"]["score"]:
                         res = {**old, "retried": {k: res[k] for k in ("steps", "wall_s", "parent", "gate")}}
                         shutil.rmtree(new_dir, ignore_errors=True)
                     else:
                         shutil.rmtree(out_dir / res["name"], ignore_errors=True)
                         shutil.move(str(new_dir), str(out_dir / res["name"]))
-                    res["steps_both_tries"] = old["steps"] + (res.get("retried") or res)["steps"]
+                    res["steps_both_tries"] = (res["steps"] if res["name"] in refining
+                                               else old["steps"] + (res.get("retried") or res)["steps"])
                 record(res)
                 status("children")
         status("done")
     finally:
         pool.close()
     return manifest
+
+
+def _ckpt_steps(run: Path) -> int:
+    import torch
+
+    return int(torch.load(run / "ckpt.pt", weights_only=True)["steps"]) if (run / "ckpt.pt").is_file() else 0
+
+
+def _ckpt_steps_at(r: dict) -> int:
+    """Steps of a run when its expert was recorded (its checkpoint is saved at the stop)."""
+    return int(r.get("run_steps", r["steps"]))
 
 
 def _export_from_run(run: Path, out: Path, res: dict, episodes: int = GATE_EPISODES,
@@ -663,6 +700,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, help="start over although OUT already holds experts"),
         retry_failed: bool = typer.Option(False, help="with --resume: one more try for experts that failed "
                                           "the gate, from another parent"),
+        refine: list[str] = typer.Option(None, "--refine", help="with --resume: continue this finished expert "
+                                         "(T,F,H) until it passes with a 5% distance margin (repeatable)"),
+        retry: list[str] = typer.Option(None, "--retry", help="with --resume: train this shape (T,F,H) again "
+                                        "from another parent; the better of the two is kept (repeatable)"),
     ) -> None:
         """Train one expert per shape (root from scratch, the rest warm-started), gated."""
         from rich.console import Console
@@ -686,7 +727,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         man = train_grid(shapes, out, runs, workers, resume, ray,
                          {"child_max_steps": max_steps, "root_max_steps": root_max_steps},
                          grid_name=grid if not shape else "custom", progress=progress,
-                         retry_failed=retry_failed)
+                         retry_failed=retry_failed, refine=[Embodiment.parse(r) for r in refine or []],
+                         retry_shapes=[Embodiment.parse(r) for r in retry or []])
         npass = sum(r["pass"] for r in man["experts"])
         console.print(f"[bold]{npass}/{len(man['experts'])} experts pass the "
                       f"gate; {man.get('total_wall_s', 0):.0f} s wall-clock[/]")

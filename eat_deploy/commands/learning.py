@@ -116,14 +116,16 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         agents: int = typer.Option(2),
         seconds: float = typer.Option(20.0),
         threads: int = typer.Option(2),
-        only: str = typer.Option("", help="comma-separated method names to (re-)evaluate; others from cache"),
+        only: str = typer.Option("", help="comma-separated method names to evaluate (others: cache only)"),
+        force: bool = typer.Option(False, help="re-evaluate even where a cached evaluation matches"),
     ) -> None:
         """Evaluate every method and ablation clean and noisy; write docs/results.md with heatmaps."""
         from eat_deploy.learning.report import report
 
         _threads(threads)
         res = report(runs, out, grid=grid, trials=trials, agents=agents, seconds=seconds, nthread=threads,
-                     only=[s for s in only.split(",") if s], log=lambda m: print(m, file=sys.stderr, flush=True))
+                     only=[s for s in only.split(",") if s], force=force,
+                     log=lambda m: print(m, file=sys.stderr, flush=True))
         print(json.dumps({"out": str(out), "methods": list(res["methods"]), "wall_s": res["wall_s"]}))
 
     @bench_app.command("policy")

@@ -2,8 +2,9 @@
 
 Methods are found by name: a training run ``RUNS/<name>/`` (config.json + model.safetensors)
 wins over the bundled policy of the same name; a method with neither is listed as missing.
-Every evaluation is cached in ``RUNS/../report/<condition>/<name>.json`` so that ``--only``
-re-evaluates a few methods and keeps the rest.
+Every evaluation is cached in ``RUNS/../report/<condition>/<name>.json`` (keyed by protocol and
+weights' SHA-256): ``--only`` evaluates just the named methods (when not cached), ``--force``
+re-evaluates instead of using the cache.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def train_command(cfg_json: dict) -> str:
 
 
 def report(runs: Path, out: Path, *, grid: str = "paper80", trials: int = 3, agents: int = 2, seconds: float = 20.0,
-           nthread: int = 2, only: list[str] | None = None, log=print) -> dict:
+           nthread: int = 2, only: list[str] | None = None, force: bool = False, log=print) -> dict:
     from eat_deploy.learning.evaluate import evaluate, heatmap, mark_best
 
     t_start = time.time()
@@ -101,7 +102,7 @@ def report(runs: Path, out: Path, *, grid: str = "paper80", trials: int = 3, age
                 continue
             f = cache / cond / f"{name}.json"
             n_trials = min(trials, MAX_TRIALS.get(name, trials))
-            fresh = bool(only) and name in only
+            fresh = force and (not only or name in only)
             key = (grid, n_trials, agents, seconds)
             twin = next((o for o, r in results[cond].items() if sha.get(o) == sha[name] and sha[name]
                          and (r["grid"], r["trials"], r["agents"], r["seconds"]) == key), None)

@@ -37,6 +37,8 @@ def collect(experts_dir: Path, shapes_spec: str, trajectories: int, out: Path, *
         raise UserError("--trajectories must be >= 1")
     shapes = parse_grid(shapes_spec)
     experts_dir = Path(experts_dir)
+    if not (experts_dir / "manifest.json").is_file():
+        raise UserError(f"{experts_dir}: no manifest.json (an expert registry written by `eat-deploy experts train`)")
     manifest = load_manifest(experts_dir)
     by_name = {r["name"]: r for r in manifest["experts"]}
     pols, ids = [], []

@@ -30,6 +30,14 @@ PACKAGE_DIR = Path(__file__).resolve().parent.parent
 EXPERTS_DIR = PACKAGE_DIR / "policies" / "experts"
 SINGLE_DIR = PACKAGE_DIR / "policies" / "ppo-single"
 RUNS_DIR = Path(os.environ.get("EAT_RUNS_DIR", Path.cwd() / "runs")) / "experts"
+
+
+def _relative(path) -> str:
+    """A path relative to the working directory when it lies below it (registries stay portable)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 MANIFEST_VERSION = 1
 
 #: the gate (issue 3): fractions of the commanded 0.5 m/s x 20 s, etc.
@@ -347,7 +355,7 @@ def train_one(job: dict) -> dict:
         export_actor(out_dir, layers, embodiment=e, extra=extra)
     log.close()
     return {"name": name, "shape": e.to_list(), "steps": steps, "wall_s": round(wall, 1), "parent": parent,
-            "gate": gate, "pass": bool(gate["pass"]), "run_dir": str(run_dir), "stopped": not passed and
+            "gate": gate, "pass": bool(gate["pass"]), "run_dir": _relative(run_dir), "stopped": not passed and
             steps < max_steps, "total_s": round(time.time() - t_start, 1)}
 
 

@@ -75,10 +75,13 @@ def test_padding_never_nan():
     assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
 
 
-@pytest.mark.parametrize("emb_dim,horizon", [(3, 4), (3, 1), (0, 3), (3, 20)])
-def test_step_equals_full_forward(emb_dim, horizon):
-    """State-wise rolling-cache steps == the training forward pass over the whole episode."""
-    m = _model(emb_dim=emb_dim, horizon=horizon)
+@pytest.mark.parametrize("emb_dim,horizon,max_t", [(3, 4, 1024), (3, 1, 1024), (0, 3, 1024), (3, 20, 1024), (3, 4, 16)])
+def test_step_equals_full_forward(emb_dim, horizon, max_t):
+    """State-wise rolling-cache steps == the training forward pass over the whole episode.
+
+    ``max_t`` 16 < 50 steps: past the last timestep embedding both paths clamp (long robot runs).
+    """
+    m = _model(emb_dim=emb_dim, horizon=horizon, max_timestep=max_t)
     b, t = 3, 50
     obs, act, emb = _inputs(b, t, seed=1)
     full = m(obs, act, emb if emb_dim else None)

@@ -253,7 +253,7 @@ class GPT(nn.Module):
         """
         cfg = self.cfg
         b = obs.shape[0]
-        tm1 = (t - 1).clamp(min=0)
+        tm1 = (t - 1).clamp(0, cfg.max_timestep - 1)
         t_emb = self.embed_t(t.clamp(0, cfg.max_timestep - 1))
         a_tok = self.embed_a((prev_act - self.act_mean) / self.act_std) + self.embed_t(tm1)
         s_tok = self.embed_s((obs - self.obs_mean) / self.obs_std) + t_emb
@@ -294,7 +294,7 @@ class GPT(nn.Module):
         cfg = self.cfg
         b = obs.shape[0]
         n = cfg.tokens_per_step
-        tm1 = (t - 1).clamp(min=0)
+        tm1 = (t - 1).clamp(0, cfg.max_timestep - 1)
         t_emb = self.embed_t(t.clamp(0, cfg.max_timestep - 1))
         parts = [self.embed_a((prev_act - self.act_mean) / self.act_std) + self.embed_t(tm1),
                  self.embed_s((obs - self.obs_mean) / self.obs_std) + t_emb]

@@ -49,7 +49,7 @@ def resolve_policy(name: str | None, allow_stand_fallback: bool):
 def resolve_embodiment(embodiment: str | None, morphology: Path | None, policy, required: bool):
     """The embodiment from --embodiment or --morphology (exactly one), else the policy's own shape."""
     from eat_deploy.control.morphology import load_morphology
-    from sim_twin.embodiment import STOCK, Embodiment, EmbodimentError
+    from sim_twin.embodiment import PAPER_STOCK, STOCK, Embodiment, EmbodimentError
 
     if embodiment is not None and morphology is not None:
         raise UserError("give either --embodiment or --morphology, not both")
@@ -70,8 +70,10 @@ def resolve_embodiment(embodiment: str | None, morphology: Path | None, policy, 
         import numpy as np
 
         lo, hi = (np.asarray(v, dtype=float) for v in rng)
-        if not (np.all(lo <= STOCK.as_array()) and np.all(STOCK.as_array() <= hi)):
-            return Embodiment.from_sequence(((lo + hi) / 2).tolist())
+        for shape in (STOCK, PAPER_STOCK):  # the robot's own shape, else the paper's stock shape
+            if np.all(lo - 1e-6 <= shape.as_array()) and np.all(shape.as_array() <= hi + 1e-6):
+                return shape
+        return Embodiment.from_sequence(((lo + hi) / 2).tolist())
     return STOCK
 
 

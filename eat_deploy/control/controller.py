@@ -239,7 +239,7 @@ class Controller:
         self._last_action = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
         self._last_obs: np.ndarray | None = None
         self._q_des = robot.DEFAULT_POSE.copy()
-        self._kp, self._kd = safety.policy_gains()
+        self._kp, self._kd = safety.stand_gains()  # policy gains from the go on
         self._p0: np.ndarray | None = None
         self._distance_final: float | None = None
         self._last_tick_wall: float | None = None
@@ -415,6 +415,7 @@ class Controller:
         self._last_action = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
         self._policy_t0 = now
         self._p0 = self.state.estimate.p.copy()
+        self._kp, self._kd = safety.policy_gains()
         self.mode = Mode.POLICY
         self._log(
             f"policy {self.telemetry.policy!r} running"

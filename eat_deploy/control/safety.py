@@ -214,3 +214,15 @@ def damping_gains() -> tuple[np.ndarray, np.ndarray]:
 
 def policy_gains() -> tuple[np.ndarray, np.ndarray]:
     return np.full(robot.NUM_JOINTS, POLICY_KP), np.full(robot.NUM_JOINTS, POLICY_KD)
+
+
+#: stand-up and hold gains, stiffer than the policy's: a kp-20 stand sags 0.1-0.3 rad at the knees
+#: and pitches, a posture the experts never met at the start of a training episode (measured: the
+#: forward-CoM shape 0.3,0.2,0.25 fell within 1.3 s of a kp-20 stand for every learned policy, and
+#: walked 2 m in 5 s after a kp-40 stand); like Cheetah-Software's stand controllers
+STAND_KP = 40.0
+STAND_KD = 1.0
+
+
+def stand_gains() -> tuple[np.ndarray, np.ndarray]:
+    return np.full(robot.NUM_JOINTS, STAND_KP), np.full(robot.NUM_JOINTS, STAND_KD)

@@ -269,4 +269,16 @@ def write_markdown(out: Path, runs: Path, found: dict, results: dict, combined: 
     extra = out.parent / "results-notes.md"
     if extra.is_file():
         lines += ["## Notes", "", extra.read_text().strip(), ""]
-    out.write_text("\n".join(lines) + "\n")
+    out.write_text("\n".join(lines) + "\n" + _kept_sections(out))
+
+
+def _kept_sections(out) -> str:
+    """Sections other commands own in the same file (``evolve compare`` writes the Evolution one
+    between ``<!-- evolution:begin -->`` / ``<!-- evolution:end -->``): carried over verbatim."""
+    import re
+
+    if not out.is_file():
+        return ""
+    text = out.read_text()
+    kept = [m.group(0) for m in re.finditer(r"<!-- (\w+):begin -->.*?<!-- \1:end -->", text, re.S)]
+    return "".join("\n" + block + "\n" for block in kept)

@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
+
+# A run started in the background (`nohup ... &`) inherits SIGINT as ignored, and so would every
+# process the tests start; the tests stop their children (twin, lcm-logger) with SIGINT, so give
+# SIGINT back its default meaning here, before any child is spawned.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 IN_NETNS = os.environ.get("EAT_NETNS") == "1"
 #: the LCM URL every multi-process test uses; it only ever exists inside scripts/netns-run

@@ -113,7 +113,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         out: Path = typer.Option(Path("docs/results.md"), help="results page to write"),
         grid: str = typer.Option("paper80"),
         trials: int = typer.Option(3),
-        agents: int = typer.Option(2),
+        agents: int = typer.Option(1, help="robots per cell and trial"),
         seconds: float = typer.Option(20.0),
         threads: int = typer.Option(2),
         only: str = typer.Option("", help="comma-separated method names to evaluate (others: cache only)"),

@@ -99,6 +99,7 @@ def twin(
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with SIGINT ignored
     try:
         server.run(seconds=seconds, pacing=pacing, on_tick=status)
     except KeyboardInterrupt:

@@ -20,8 +20,8 @@ METHODS = [
     ("transformer", "Transformer", "method"),
     ("eabc", "EABC", "method"),
     ("ppo-single", "PPO (single, stock shape)", "method"),
-    ("eat-banded", "EAT, banded mask + rolling cache, H=20", "ablation"),
-    ("eat-windowed", "EAT, windowed (paper / DT), H=20", "ablation"),
+    ("eat-banded", "EAT, banded mask + rolling cache, H=20, 24-min run", "ablation"),
+    ("eat-windowed", "EAT, windowed (paper / DT), H=20, 16-min run", "ablation"),
     ("eat-h1", "EAT, H=1 (no history)", "ablation"),
     ("eat-ld", "EAT trained on LD (8 shapes)", "ablation"),
     ("eat-ld5k", "EAT trained on LD-5k (8 shapes, 5x data)", "ablation"),
@@ -65,6 +65,8 @@ def train_command(cfg_json: dict) -> str:
     parts.append(f"--steps {c['steps']} --batch-size {c['batch_size']} --lr {c['lr']} --seed {c['seed']}")
     if c.get("minutes"):
         parts.append(f"--minutes {c['minutes']}")
+    if c.get("threads"):
+        parts.append(f"--threads {c['threads']}")
     if c.get("context"):
         parts.append(f"--context {c['context']}")
     if c.get("warmup") != 200:

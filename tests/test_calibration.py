@@ -194,8 +194,8 @@ def test_live_excitation_against_the_twin_over_udpm(netns_url, tmp_path):
     from eat_deploy.replay.reader import scan_log
     from eat_deploy.replay.summary import summarise
 
-    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--seconds",
-                             "30", "--lcm-url", netns_url], start_new_session=True,
+    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--rt-priority",
+                             "10", "--seconds", "30", "--lcm-url", netns_url], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     log = tmp_path / "excite.lcmlog"
     try:

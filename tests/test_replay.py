@@ -349,14 +349,14 @@ def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir)
     # own sessions: the lcm-logger console script is a wrapper around the native binary, and SIGINT to the
     # whole group makes the binary flush and close its log (a plain terminate() leaves it running)
     logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(logger_log)], start_new_session=True)
-    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--seconds",
-                             "30", "--record", str(twin_log), "--lcm-url", netns_url],
+    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--rt-priority",
+                             "10", "--seconds", "30", "--record", str(twin_log), "--lcm-url", netns_url],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         time.sleep(1.0)
         run = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "run", "--policy", str(policy_dir),
                               "--embodiment", "0.30,0.195,0.195", "--yes", "--seconds", "2", "--quiet", "--json",
-                              "--log", str(run_log_path), "--lcm-url", netns_url],
+                              "--rt-priority", "20", "--log", str(run_log_path), "--lcm-url", netns_url],
                              capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stderr
         time.sleep(0.3)

@@ -52,7 +52,8 @@ def _cli(*args: str, **kw) -> subprocess.Popen:
 
 
 def _twin(*args: str) -> subprocess.Popen:
-    return _cli("twin", "--lcm-url", URL, "--quiet", *args)
+    # real-time priority: a normal-priority twin on a loaded 2-core machine can stall > 50 ms
+    return _cli("twin", "--lcm-url", URL, "--quiet", "--rt-priority", "10", *args)
 
 
 def _wait_line(proc: subprocess.Popen, needle: str, timeout: float) -> list[str]:

@@ -47,6 +47,7 @@ from eat_deploy.control import safety
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS, StateStore
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
+from eat_deploy.realtime import set_realtime_priority  # noqa: F401  (re-exported for run)
 from lcm_types.fast import encode_leg_control_command
 from sim_twin import robot
 from sim_twin.embodiment import Embodiment
@@ -668,22 +669,6 @@ PHASE_SLEW_S = 0.0001
 PHASE_GAIN = 0.5
 #: ``on_step`` (dashboard) runs only when at least this much time is left before the next step
 ON_STEP_SLACK_S = 0.010
-
-
-def set_realtime_priority(priority: int) -> str | None:
-    """SCHED_FIFO at ``priority`` (1-99) for this process; None on success, else why not.
-
-    On a loaded computer the 50 Hz wake-ups of a normal-priority process are delayed by
-    the scheduler by up to a few ms; a real-time priority removes that (needs root or
-    CAP_SYS_NICE / an rtprio limit).
-    """
-    if priority <= 0:
-        return None
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(int(priority), 99)))
-    except (OSError, AttributeError) as exc:
-        return f"cannot set SCHED_FIFO priority {priority}: {exc}"
-    return None
 
 
 def _drain(lc: lcm.LCM, fd: int, limit: int = 200) -> None:

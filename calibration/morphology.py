@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from calibration import DATA_DIR, load_torso_mapping
+from sim_twin.embodiment import Embodiment, EmbodimentError
 
 FORMAT = "eat-deploy morphology record"
 VERSION = 1
@@ -132,3 +133,33 @@ def write_record(record: dict, path: str | Path | None = None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=2) + "\n")
     return path
+
+
+class MorphologyError(ValueError):
+    """A morphology record that cannot be used."""
+
+
+def read_record(path: str | Path) -> tuple[Embodiment, dict]:
+    """(embodiment, the whole record) from a JSON morphology record (``run/evolve --morphology``).
+
+    Only ``"embodiment": [T, F, H]`` (metres, paper scale) is required; the other keys (parts,
+    measured lengths, date, operator) are kept as metadata.
+    """
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text())
+    except OSError as exc:
+        raise MorphologyError(f"cannot read morphology record {path}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise MorphologyError(f"{path} is not valid JSON: {exc}") from None
+    if not isinstance(record, dict) or "embodiment" not in record:
+        raise MorphologyError(f'{path}: a morphology record needs an "embodiment": [T, F, H] key (metres)')
+    values = record["embodiment"]
+    if not isinstance(values, list | tuple) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in values
+    ):
+        raise MorphologyError(f'{path}: "embodiment" must be a list of 3 numbers in metres, got {values!r}')
+    try:
+        return Embodiment.from_sequence(values), record
+    except EmbodimentError as exc:
+        raise MorphologyError(f"{path}: {exc}") from None

@@ -139,15 +139,10 @@ def joints(
 ) -> None:
     """Joint zero offsets from a log of the robot in its calibration pose."""
     from calibration.joints import DEFAULT_PATH, OffsetError, describe, measure_offsets, write_offsets
-    from eat_deploy.replay.reader import NotALogError, scan_log
+    from eat_deploy.replay.reader import scan_user_log
 
     console = _console()
-    if not log.exists():
-        raise UserError(f"no such log: {log}")
-    try:
-        scan = scan_log(log)
-    except NotALogError as exc:
-        raise UserError(str(exc)) from None
+    scan = scan_user_log(log)
     if scan.damaged:
         console.print(f"[yellow]log damaged at byte {scan.damage_offset}: using the {len(scan.events)} readable "
                       "events[/]")

@@ -75,7 +75,7 @@ def replay(
 
 def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop, loops, check_policy, policy,
             tolerance, plot, export_mcap, export_csv, twin, twin_params, embodiment, base, segment) -> int:
-    from eat_deploy.replay.reader import NotALogError, scan_log
+    from eat_deploy.replay.reader import scan_user_log
     from eat_deploy.replay.summary import print_summary, summarise
 
     if channel is not None:
@@ -85,12 +85,7 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
             raise UserError(f"--channel {channel!r} is not a valid regex: {exc}") from None
     if base not in ("free", "fixed"):
         raise UserError("--base must be free or fixed")
-    if not log.exists():
-        raise UserError(f"no such log: {log}")
-    try:
-        scan = scan_log(log)
-    except NotALogError as exc:
-        raise UserError(str(exc)) from None
+    scan = scan_user_log(log)
     out = summarise(scan)
     events = scan.events
     if not json_out:

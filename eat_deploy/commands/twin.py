@@ -12,7 +12,6 @@ import typer
 
 from eat_deploy.errors import UserError
 
-ROBOT_URL = "udpm://239.255.76.67:7667?ttl=255"
 
 
 def _parse_embodiment(text: str):

@@ -209,3 +209,15 @@ def write_log(path: str | Path, events, start_eventnum: int = 0) -> None:
             f.write(HEADER.pack(SYNC, start_eventnum + i, e.timestamp, len(ch), len(e.data)))
             f.write(ch)
             f.write(e.data)
+
+
+def scan_user_log(path: str | Path):
+    """:func:`scan_log` for a path the user gave: a missing file or a non-log is a UserError."""
+    from eat_deploy.errors import UserError
+
+    if not Path(path).exists():
+        raise UserError(f"no such log: {path}")
+    try:
+        return scan_log(path)
+    except NotALogError as exc:
+        raise UserError(str(exc)) from None

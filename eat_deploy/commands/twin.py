@@ -13,7 +13,6 @@ import typer
 from eat_deploy.errors import UserError
 
 
-
 def _parse_embodiment(text: str):
     from sim_twin.embodiment import Embodiment, EmbodimentError
 

@@ -1,10 +1,12 @@
 """Batched training environment: the legged_gym flat task on the twin's model and actuation law.
 
 Why in-process and batched: PPO needs ~10^6-10^7 steps per expert on 2 CPU cores.  All
-sub-environments live in one :class:`mujoco.batch.Batch` (threads that release the GIL),
-each on its own ``MjModel`` (shape, friction and added mass differ per env; the models come
-from :func:`sim_twin.model.build_model`, so they have identical sizes and Batch accepts
-them).  The actuation law :func:`sim_twin.actuation.joint_torque` is evaluated batched in
+sub-environments live in one :class:`mujoco.batch.Batch` (threads that release the GIL).
+Each env has its own ``MjModel`` in :attr:`LeggedEnv.models` (shape, friction and added mass
+differ per env; all come from :func:`sim_twin.model.build_model`, so they have identical
+sizes), but the batch runs one shared model with the fields that differ *expanded* per
+simulation: one model stays in cache, which measured ~6 % faster than one model per
+simulation (``set_models``).  The actuation law :func:`sim_twin.actuation.joint_torque` is evaluated batched in
 NumPy before *every* physics substep, exactly as :class:`sim_twin.twin.Twin` does.
 
 Contacts are read kinematically (flat ground at z = 0): a foot is in contact when its sphere
@@ -197,7 +199,7 @@ class LeggedEnv:
         self.max_episode_length = cfg.max_episode_length
         self._build_models()
         self.batch = mujoco.batch.Batch(self.models[0], nsim=n, nthread=cfg.nthread, persistent=True)
-        self.batch.set_models(self.models)
+        self._expand_per_env_fields()
         self.qpos = self.batch.bind("qpos")
         self.qvel = self.batch.bind("qvel")
         self.ctrl = self.batch.bind("ctrl")
@@ -250,6 +252,19 @@ class LeggedEnv:
             m.geom_friction[floor, 0] = fric[i]
             m.body_mass[m.body("trunk").id] += mass[i]
             self.models.append(m)
+
+    def _expand_per_env_fields(self) -> None:
+        """Write each env's values of every model field that differs between the envs."""
+        shapes = list({e: m for e, m in zip(self.embodiments, self.models, strict=True)}.values())
+        names = {"geom_friction", "body_mass"}  # randomised per env
+        for name in mujoco.batch.MODEL_FIELDS:
+            if "." in name:
+                continue  # opt.*: the builder sets them identically for every shape
+            first = getattr(shapes[0], name)
+            if any(not np.array_equal(first, getattr(m, name)) for m in shapes[1:]):
+                names.add(name)
+        for name in sorted(names):
+            self.batch.expand(name)[:] = np.stack([getattr(m, name) for m in self.models])
 
     # --- reset --------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
@@ -315,7 +330,8 @@ class LeggedEnv:
             self.ctrl[:] = tau
             if self.ctrl_log is not None:
                 self.ctrl_log.append(tau)
-            self.batch.step(stage=mujoco.mjtStage.mjSTAGE_POS if i == last else mujoco.mjtStage.mjSTAGE_NONE)
+            # VEL, not POS: the next step continues from these stages, so they cost nothing extra
+            self.batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL if i == last else mujoco.mjtStage.mjSTAGE_NONE)
         self.torques = tau
 
     def foot_contacts(self) -> np.ndarray:

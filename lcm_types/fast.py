@@ -56,6 +56,7 @@ __all__ = [
     "encode_leg_control_command",
     "encode_leg_control_data",
     "encode_microstrain",
+    "encode_microstrain_sample",
     "encode_state_estimator",
 ]
 
@@ -183,6 +184,16 @@ def encode_microstrain(
     return (
         _FP_MICROSTRAIN + flat.astype(_BE_F4).tobytes() + _PACKETS.pack(int(good_packets), int(bad_packets))
     )
+
+
+def encode_microstrain_sample(sample: np.ndarray, good_packets: int, bad_packets: int) -> bytes:
+    """Encoded ``microstrain_lcmt`` from one (13,) sample in message order: quat, rpy, omega, acc.
+
+    The twin's 1 kHz path: one conversion, no concatenation.
+    """
+    if np.shape(sample) != (13,):
+        raise ValueError(f"microstrain sample: expected 13 values (quat, rpy, omega, acc), got {np.shape(sample)}")
+    return _FP_MICROSTRAIN + np.asarray(sample).astype(_BE_F4).tobytes() + _PACKETS.pack(good_packets, bad_packets)
 
 
 def _decode_error(

@@ -7,12 +7,15 @@ Symbols: l1 = abad link + knee y-offset (times the side sign), l2 = thigh, l3 = 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sim_twin import robot
 
 _L1S = (robot.ABAD_LINK + robot.KNEE_Y_OFFSET) * robot.SIDE_SIGN
 _L2 = robot.THIGH_LINK
+_L1S_LIST = _L1S.tolist()
 
 
 def _trig(q: np.ndarray):
@@ -55,34 +58,30 @@ def foot_jacobian(q: np.ndarray, shanks: np.ndarray) -> np.ndarray:
 
 def foot_velocity(q: np.ndarray, qd: np.ndarray, shanks: np.ndarray) -> np.ndarray:
     """Foot velocities in the hip frames, J(q) qd: (..., 12) -> (..., 4, 3)."""
-    return foot_state(q, qd, shanks)[1]
+    return np.einsum("...ij,...j->...i", foot_jacobian(q, shanks), np.reshape(qd, (*np.shape(qd)[:-1], 4, 3)))
 
 
-def foot_state(q: np.ndarray, qd: np.ndarray, shanks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Foot positions and velocities J(q) qd together, sharing the trigonometry (twin hot path).
+def foot_state(q: np.ndarray, qd: np.ndarray, shanks: np.ndarray) -> tuple[list[float], list[float]]:
+    """One robot's foot positions and velocities J(q) qd, as two flat 12-lists (twin hot path).
 
-    With R = l3 cos(q2 + q3) + l2 cos q2 and p_x = l3 sin(q2 + q3) + l2 sin q2:
+    The formulas of :func:`foot_position` and :func:`foot_jacobian`, fused and in plain floats:
+    for 12 joints NumPy's per-call cost dominates (15 us against 5 us; the twin publishes this
+    at 500 Hz).  With R = l3 cos(q2 + q3) + l2 cos q2 and p_x = l3 sin(q2 + q3) + l2 sin q2,
     dR = -p_x qd2 - l3 sin(q2 + q3) qd3, so J qd needs no explicit Jacobian.
     """
-    q = np.asarray(q, dtype=np.float64).reshape(*np.shape(q)[:-1], 4, 3)
-    angles = q.copy()
-    angles[..., 2] += q[..., 1]  # (q1, q2, q2 + q3): one sin and one cos call for all
-    s, c = np.sin(angles), np.cos(angles)
-    s1, s2, s23 = s[..., 0], s[..., 1], s[..., 2]
-    c1, c2, c23 = c[..., 0], c[..., 1], c[..., 2]
-    qd = np.asarray(qd, dtype=np.float64).reshape(s1.shape + (3,))
-    qd1, qd2, qd3 = qd[..., 0], qd[..., 1], qd[..., 2]
-    l3 = np.asarray(shanks, dtype=np.float64)
-    l3s23, l3c23 = l3 * s23, l3 * c23
-    reach = l3c23 + _L2 * c2
-    px = l3s23 + _L2 * s2
-    py = _L1S * c1 + s1 * reach
-    pz = _L1S * s1 - c1 * reach
-    dreach = -px * qd2 - l3s23 * qd3
-    p = np.empty(s1.shape + (3,))
-    v = np.empty(s1.shape + (3,))
-    p[..., 0], p[..., 1], p[..., 2] = px, py, pz
-    v[..., 0] = (l3c23 + _L2 * c2) * qd2 + l3c23 * qd3
-    v[..., 1] = -pz * qd1 + s1 * dreach
-    v[..., 2] = py * qd1 - c1 * dreach
+    q, qd, l3s = q.tolist(), qd.tolist(), np.asarray(shanks, dtype=np.float64).tolist()
+    p: list[float] = []
+    v: list[float] = []
+    for leg in range(4):
+        q1, q2, q3 = q[3 * leg:3 * leg + 3]
+        d1, d2, d3 = qd[3 * leg:3 * leg + 3]
+        l3, l1 = l3s[leg], _L1S_LIST[leg]
+        s1, c1 = math.sin(q1), math.cos(q1)
+        s2, c2 = math.sin(q2), math.cos(q2)
+        l3s23, l3c23 = l3 * math.sin(q2 + q3), l3 * math.cos(q2 + q3)
+        reach, px = l3c23 + _L2 * c2, l3s23 + _L2 * s2
+        py, pz = l1 * c1 + s1 * reach, l1 * s1 - c1 * reach
+        dreach = -px * d2 - l3s23 * d3
+        p += (px, py, pz)
+        v += (reach * d2 + l3c23 * d3, -pz * d1 + s1 * dreach, py * d1 - c1 * dreach)
     return p, v

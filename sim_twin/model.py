@@ -13,6 +13,8 @@ embodiment changes the hip spacing and the shanks (see docs/embodiment.md).
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -200,10 +202,21 @@ def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAU
             biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0.0] * 10,
             ctrllimited=False, forcelimited=True, forcerange=[-limit, limit],
         )
-    spec.add_sensor(name="imu_acc", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+    # the MicroStrain's readings, adjacent in sensordata in its message's order (quat, omega, acc)
+    # so that one slice is one IMU sample, all taken at the same instant
+    spec.add_sensor(name="imu_quat", type=mujoco.mjtSensor.mjSENS_FRAMEQUAT,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu")
     spec.add_sensor(name="imu_gyro", type=mujoco.mjtSensor.mjSENS_GYRO,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu")
+    spec.add_sensor(name="imu_acc", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu")
+    # the same three, one IMU period late (MuJoCo's sensor history): the twin reads two 1 kHz
+    # samples per 500 Hz controller tick and so wakes Python once per tick, not twice
+    for name, kind in (("quat", mujoco.mjtSensor.mjSENS_FRAMEQUAT), ("gyro", mujoco.mjtSensor.mjSENS_GYRO),
+                       ("acc", mujoco.mjtSensor.mjSENS_ACCELEROMETER)):
+        late = spec.add_sensor(name=f"imu_{name}_late", type=kind, objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu")
+        late.delay = robot.IMU_PERIOD
+        late.nsample = math.ceil(robot.IMU_PERIOD / dt - 1e-9) + 1
     qpos = np.concatenate([[0, 0, z0, 1, 0, 0, 0], robot.DEFAULT_POSE])
     spec.add_key(name="default", qpos=qpos.tolist())
     spec.add_key(name="stand", qpos=np.concatenate([[0, 0, stand_height(e, robot.STAND_POSE), 1, 0, 0, 0],

@@ -21,6 +21,9 @@ SIDE_SIGN = np.array([-1.0, 1.0, -1.0, 1.0])
 #: +1 for front legs, -1 for hind legs.
 FRONT_SIGN = np.array([1.0, 1.0, -1.0, -1.0])
 
+#: the MicroStrain IMU's sample period [s] (its LCM logger publishes every sample, 1 kHz)
+IMU_PERIOD = 0.001
+
 # --- link geometry [m] ---------------------------------------------------------------
 ABAD_LINK = 0.062  # l1: abad pivot to hip axis, along y
 THIGH_LINK = 0.209  # l2: hip axis to knee axis, along -z

@@ -39,15 +39,16 @@ from lcm_types.fast import (
     decode_leg_control_command,
     encode_leg_control_command,
     encode_leg_control_data,
-    encode_microstrain,
+    encode_microstrain_sample,
     encode_state_estimator,
 )
+from sim_twin import robot
 from sim_twin.embodiment import Embodiment
 from sim_twin.terrain import Terrain
 from sim_twin.twin import JointCommand, Twin
 
 CONTROL_TICK = 0.002  # the robot's leg-controller / SPI period (500 Hz)
-IMU_TICK = 0.001  # MicroStrain logger period (1 kHz)
+IMU_TICK = robot.IMU_PERIOD  # MicroStrain logger period (1 kHz)
 VIS_TICK = 1 / 60
 STATUS_TICK = 0.1
 LOCKSTEP_PERIOD = 0.02  # one policy step
@@ -97,6 +98,8 @@ class TwinServer:
         self._pending_steps = 0
         self._log = lcm.EventLog(str(record), "w", overwrite=True) if record else None
         self._good_packets = 0
+        self._encoded_command: JointCommand | None = None
+        self._command_bytes = b""
         self._set_rates()
         self._subs = [
             lc.subscribe(CHANNELS["command"], self._on_command),
@@ -110,6 +113,10 @@ class TwinServer:
         self._imu_every = _every(IMU_TICK, dt)
         self._vis_every = _every(VIS_TICK, dt)
         self._status_every = _every(STATUS_TICK, dt)
+        # the mid-tick IMU sample can be read back from the model's delayed IMU sensors
+        late = self.twin.model.sensor("imu_quat_late").id
+        self._read_back = (self._data_every == 2 * self._imu_every
+                           and abs(self.twin.model.sensor_delay[late] - self._imu_every * dt) < 1e-9)
 
     def close(self) -> None:
         for sub in self._subs:
@@ -135,17 +142,18 @@ class TwinServer:
             CHANNELS["state_estimator"],
             encode_state_estimator(s.position, s.v_world, s.v_body, s.rpy, s.omega_body, s.omega_world, s.quat),
         )
-        self._publish(
-            CHANNELS["leg_control_command"],
-            encode_leg_control_command(
+        if c is not self._encoded_command:  # commands change at 50 Hz, this runs at 500 Hz
+            self._encoded_command = c
+            self._command_bytes = encode_leg_control_command(
                 c.tau_ff, _ZERO12, c.q_des, c.qd_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, c.kp, c.kd
-            ),
-        )
+            )
+        self._publish(CHANNELS["leg_control_command"], self._command_bytes)
 
-    def publish_imu(self) -> None:
-        quat, rpy, omega, acc = self.twin.imu()
+    def publish_imu(self, late: bool = False) -> None:
+        """One MicroStrain sample: the current one, or (``late``) the one of an IMU period ago."""
         self._good_packets += 1
-        self._publish(CHANNELS["microstrain"], encode_microstrain(quat, rpy, omega, acc, self._good_packets, 0))
+        self._publish(CHANNELS["microstrain"],
+                      encode_microstrain_sample(self.twin.imu(late), self._good_packets, 0))
 
     def publish_visualization(self) -> None:
         msg = cheetah_visualization_lcmt()
@@ -226,8 +234,12 @@ class TwinServer:
             self.shutdown = True
 
     # --- stepping -------------------------------------------------------------------
-    def _tick(self, steps: int) -> None:
-        """Publish what is due at the current physics step, then simulate ``steps`` steps."""
+    def _tick(self, steps: int, read_back: bool = False) -> None:
+        """Publish what is due at the current physics step, then simulate ``steps`` steps.
+
+        ``read_back``: the steps cross one IMU sample and end one IMU period after it, so that
+        sample is published afterwards from the delayed IMU sensors (same values, same order).
+        """
         twin = self.twin
         k = twin.physics_steps
         if k % self._data_every == 0:
@@ -240,17 +252,28 @@ class TwinServer:
         if k % self._status_every < steps:
             self.publish_status()
         twin.step(steps)
+        if read_back:
+            self.publish_imu(late=True)
 
     def advance(self, seconds: float) -> None:
         """Simulate ``seconds`` (rounded to physics steps), publishing and receiving as due.
 
-        Python runs once per IMU sample (1 kHz); between samples MuJoCo steps natively.
+        Python runs once per controller tick (500 Hz); between ticks MuJoCo steps natively,
+        and the IMU sample in the middle of a tick is read back from the delayed IMU sensors.
         """
         n = max(1, round(seconds / self.twin.dt))
-        every = self._imu_every
+        imu, data = self._imu_every, self._data_every
         while n > 0:
-            steps = min(n, every - self.twin.physics_steps % every)
-            self._tick(steps)
+            k = self.twin.physics_steps
+            steps = min(n, data - k % data)
+            mid = k - k % imu + imu  # the next IMU sample after k
+            read_back = False
+            if mid < k + steps:
+                if self._read_back and k + steps == mid + imu:
+                    read_back = True
+                else:
+                    steps = mid - k
+            self._tick(steps, read_back)
             n -= steps
 
     def _drain(self) -> None:

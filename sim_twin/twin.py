@@ -133,6 +133,8 @@ class Twin:
         self._ground = {self.model.geom(n).id for n in ("floor", "platform") if _has_geom(self.model, n)}
         self._foot_geoms = [self.model.geom(n).id for n in FOOT_GEOMS]
         self._acc_adr = self.model.sensor("imu_acc").adr[0]
+        self._imu_adr = self.model.sensor("imu_quat").adr[0]
+        self._imu_late_adr = self.model.sensor("imu_quat_late").adr[0]
         self._control_every = max(1, round(CONTROL_TICK / self.dt))
         self._pd = NativePD(self.model, self.actuator)
 
@@ -162,7 +164,8 @@ class Twin:
         self._yaw0 = quat_to_rpy(self.data.qpos[3:7])[2]
         self._unyaw = _yaw_quat(-self._yaw0)
         self._unyaw_rot = _rotation(self._unyaw)
-        self._xy0 = self.data.qpos[:2].copy()
+        x0, y0 = self.data.qpos[:2]
+        self._pos0 = self._unyaw_rot @ np.array([x0, y0, 0.0])  # the start point, estimator frame
 
     # --- commands ------------------------------------------------------------------------
     def set_command(self, command: JointCommand) -> None:
@@ -171,6 +174,7 @@ class Twin:
 
     def _apply(self, c: JointCommand) -> None:
         self.command = c
+        self._tau_bias = c.tau_ff + c.kp * c.q_des + c.kd * c.qd_des
         self._pd.set_command(c.q_des, c.qd_des, c.kp, c.kd, c.tau_ff, enabled=c.enabled)
 
     def push(self, dv_world: np.ndarray) -> None:
@@ -195,8 +199,7 @@ class Twin:
                     self._apply(due)
                 self._pd.update(d)
             k = min(n, every - self.physics_steps % every)
-            for _ in range(k):  # a short loop beats mj_step(nstep=k): ~10 us less per call
-                mujoco.mj_step(self.model, d)
+            mujoco.mj_step(self.model, d, nstep=k)
             self.physics_steps += k
             n -= k
 
@@ -222,18 +225,17 @@ class Twin:
             acc += self.rng.normal(0.0, noise.acc, 3)
         rot = _rotation(quat)
         v_world = self._unyaw_rot @ d.qvel[:3]
-        pos = d.qpos[:3].copy()
-        pos[:2] -= self._xy0
         c = self.command
-        tau_est = c.tau_ff + c.kp * (c.q_des - q) + c.kd * (c.qd_des - qd) if c.enabled else np.zeros(12)
+        # tau_ff + kp (q_des - q) + kd (qd_des - qd), the constant part cached per command
+        tau_est = self._tau_bias - c.kp * q - c.kd * qd if c.enabled else np.zeros(12)
         p, v = kinematics.foot_state(q, qd, self._shanks)
         return RobotState(
             q=q,
             qd=qd,
-            p=p.reshape(12),
-            v=v.reshape(12),
+            p=np.array(p),
+            v=np.array(v),
             tau_est=tau_est,
-            position=self._unyaw_rot @ pos,
+            position=self._unyaw_rot @ d.qpos[:3] - self._pos0,
             v_world=v_world,
             v_body=rot.T @ v_world,
             rpy=quat_to_rpy(quat),
@@ -243,18 +245,26 @@ class Twin:
             acc=acc,
         )
 
-    def imu(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """MicroStrain readings: quat (w, x, y, z), rpy, body rates, accelerometer [m/s^2]."""
-        d = self.data
-        quat = d.qpos[3:7].copy()
-        omega = d.qvel[3:6].copy()
-        acc = d.sensordata[self._acc_adr:self._acc_adr + 3].copy()
+    def imu(self, late: bool = False) -> np.ndarray:
+        """One MicroStrain sample in its message's order (13,): quat (w, x, y, z), rpy, body rates
+        [rad/s], accelerometer [m/s^2].
+
+        MuJoCo's IMU sensors are read at one instant, the state before the last physics step
+        (as after any ``mj_step``); one slice of ``sensordata`` holds quat, rates and acc.
+        ``late``: the sample of one IMU period (``robot.IMU_PERIOD``) ago, from the delayed copies.
+        """
+        adr = self._imu_late_adr if late else self._imu_adr
+        s = self.data.sensordata[adr:adr + 10]
+        out = np.empty(13)
+        out[:4] = s[:4]
+        out[7:] = s[4:]
         if self.noise is not None:
-            quat += self.rng.normal(0.0, self.noise.quat, 4)
-            quat /= np.linalg.norm(quat)
-            omega += self.rng.normal(0.0, self.noise.gyro, 3)
-            acc += self.rng.normal(0.0, self.noise.acc, 3)
-        return quat, quat_to_rpy(quat), omega, acc
+            out[:4] += self.rng.normal(0.0, self.noise.quat, 4)
+            out[:4] /= np.linalg.norm(out[:4])
+            out[7:10] += self.rng.normal(0.0, self.noise.gyro, 3)
+            out[10:] += self.rng.normal(0.0, self.noise.acc, 3)
+        out[4:7] = quat_to_rpy(out[:4])
+        return out
 
     # --- ground truth --------------------------------------------------------------------------
     @property

@@ -163,3 +163,33 @@ def test_invalid_twin_control_is_refused_and_the_server_keeps_running():
     assert server.stats.bad_commands == 2 and "physical range" in server.last_error
     server.advance(0.01)
     server.close()
+
+
+@pytest.mark.parametrize("chunk_s", [0.02, 0.0015])
+def test_every_1khz_imu_sample_is_published_including_the_read_back_mid_tick_one(chunk_s):
+    """The server wakes once per 2 ms tick; the 1 ms sample comes from the delayed sensors.
+
+    A reference twin stepped 1 ms at a time and read directly must give the same samples, in order,
+    whatever the server's advance() chunking (0.0015 s chunks end mid-tick: no read-back there).
+    """
+    lc = lcm.LCM("memq://")
+    server = TwinServer(Twin(), lc)
+    samples: list[np.ndarray] = []
+    lc.subscribe("microstrain", lambda ch, data: samples.append(np.array(microstrain_lcmt.decode(data).omega)))
+    hold(server.twin)
+    reference = Twin()
+    hold(reference)
+    expected = []
+    for _ in range(60):  # 60 ms, walking the PD through a settle with motion in the gyro
+        expected.append(reference.imu()[7:10].astype(np.float32))
+        reference.step(round(robot.IMU_PERIOD / reference.dt))
+    for _ in range(round(0.06 / chunk_s)):
+        server.advance(chunk_s)
+    lc.handle_timeout(0)
+    while lc.handle_timeout(0) > 0:
+        pass
+    assert server._read_back
+    assert len(samples) >= 59
+    n = min(len(samples), len(expected))
+    np.testing.assert_array_equal(np.array(samples[:n], dtype=np.float32), np.array(expected[:n]))
+    assert np.abs(np.array(expected)).max() > 1e-3  # the rates moved: the comparison has teeth

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import statistics
 import time
 
 import lcm
@@ -24,36 +25,51 @@ def _one_core() -> int | None:
         return None
 
 
-def measure(seconds: float = 10.0) -> dict:
+def _raw_seconds(twin: Twin, seconds: float) -> float:
+    """Wall time of ``mj_step(nstep=...)`` over ``seconds`` from the twin's current state and controls."""
+    kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(twin.model, kind))
+    mujoco.mj_getState(twin.model, twin.data, state, kind)
+    raw = mujoco.MjData(twin.model)
+    mujoco.mj_setState(twin.model, raw, state, kind)
+    raw.ctrl[:] = twin.data.ctrl
+    t0 = time.perf_counter()
+    mujoco.mj_step(twin.model, raw, nstep=round(seconds / twin.dt))
+    return time.perf_counter() - t0
+
+
+def measure(seconds: float = 10.0, rounds: int = 5) -> dict:
     """``rtf``: the server loop over memq:// holding a PD stand, publishing at the robot's rates;
-    ``raw_rtf``: ``mj_step(nstep=...)`` on the same model and state, no Python in the loop."""
+    ``raw_rtf``: ``mj_step(nstep=...)`` on the same model and state, no Python in the loop.
+
+    The time is split into ``rounds`` pairs (server, then raw from the server's state), and each
+    figure is the median over the pairs: a burst of load from elsewhere on a shared VM then
+    spoils one pair, not the result.  ``rtf_min`` / ``ratio_min`` report the worst pair.
+    """
     core = _one_core()
     twin = Twin()
     server = TwinServer(twin, lcm.LCM("memq://"))
     twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE, np.full(12, robot.POLICY_KP),
                                             np.full(12, robot.POLICY_KD)))
     server.advance(0.5)  # settle onto the feet
-    state = np.empty(mujoco.mj_stateSize(twin.model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
-    mujoco.mj_getState(twin.model, twin.data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    published0 = server.stats.published
-    t0 = time.perf_counter()
-    server.advance(seconds)
-    wall = time.perf_counter() - t0
-    published = server.stats.published - published0
-
-    raw = mujoco.MjData(twin.model)
-    mujoco.mj_setState(twin.model, raw, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    raw.ctrl[:] = twin.data.ctrl
-    n = round(seconds / twin.dt)
-    t0 = time.perf_counter()
-    mujoco.mj_step(twin.model, raw, nstep=n)
-    raw_wall = time.perf_counter() - t0
-    rtf, raw_rtf = seconds / wall, seconds / raw_wall
+    chunk = seconds / rounds
+    rtfs, raws, published = [], [], 0
+    for _ in range(rounds):
+        before = server.stats.published
+        t0 = time.perf_counter()
+        server.advance(chunk)
+        rtfs.append(chunk / (time.perf_counter() - t0))
+        published += server.stats.published - before
+        raws.append(chunk / _raw_seconds(twin, chunk))
     server.close()
+    ratios = [a / b for a, b in zip(rtfs, raws, strict=True)]
     return {
-        "rtf": round(rtf, 2),
-        "raw_rtf": round(raw_rtf, 2),
-        "ratio": round(rtf / raw_rtf, 3),
+        "rtf": round(statistics.median(rtfs), 2),
+        "raw_rtf": round(statistics.median(raws), 2),
+        "ratio": round(statistics.median(ratios), 3),
+        "rtf_min": round(min(rtfs), 2),
+        "ratio_min": round(min(ratios), 3),
+        "rounds": rounds,
         "dt": twin.dt,
         "sim_seconds": seconds,
         "messages_per_sim_s": round(published / seconds, 1),

@@ -13,6 +13,7 @@ the training forward pass over the whole episode (torch), over all timed steps.
 
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -64,14 +65,15 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
             onnx_path = Path(p) / "model.onnx"
         else:
             export_step_onnx(model, onnx_path)
-        sess = OnnxStep(onnx_path, threads=1)
-        # ONNX cached step ---------------------------------------------------------------
-        k, v, cv = (x.numpy() for x in model.init_cache(1))
+        # ONNX cached step, as the control loop runs it ------------------------------------
+        step = OnnxStep(onnx_path, threads=1).rolling(*(x.numpy() for x in model.init_cache(1)))
         prev = np.zeros((1, cfg.act_dim), np.float32)
         acts, ts = [], []
+        gc.collect()
+        gc.freeze()  # as the controller does before its loop
         for t in range(n):
             t0 = time.perf_counter()
-            a, k, v, cv = sess(prev, emb, obs[t:t + 1], np.array([t], np.int64), k, v, cv)
+            a = step(prev, emb, obs[t:t + 1], t)
             dt = time.perf_counter() - t0
             if t >= warmup:
                 ts.append(dt)

@@ -207,6 +207,56 @@ class OnnxStep:
         return self.sess.run(None, {"prev_act": prev_act, "emb": emb, "obs": obs, "t": t, "k_cache": k,
                                     "v_cache": v, "cache_valid": valid})
 
+    def rolling(self, k, v, valid) -> RollingStep:
+        """A stateful step starting from this cache (the control loop's path)."""
+        return RollingStep(self.sess, (k, v, valid))
+
+
+class RollingStep:
+    """The exported step with its cache held in two pre-bound buffer sets that swap roles each step.
+
+    ``sess.run`` with a dict allocates and returns the 2 x 89 kB cache every step; binding
+    inputs and outputs once (ONNX Runtime's IOBinding) removes that: ~15 % less per step, the
+    same numbers.  Call it with a_{t-1}, e, s_t and t; it returns a_t.
+    """
+
+    _CACHE_IN = ("k_cache", "v_cache", "cache_valid")
+    _CACHE_OUT = ("k_out", "v_out", "valid_out")
+
+    def __init__(self, sess, cache: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        import onnxruntime as ort
+
+        self.sess = sess
+        kinds = {"tensor(float)": np.float32, "tensor(int64)": np.int64}
+        self._small = {i.name: np.zeros(i.shape, kinds[i.type]) for i in sess.get_inputs()
+                       if i.name not in self._CACHE_IN}
+        self.act = np.zeros(sess.get_outputs()[0].shape, np.float32)
+        sets = [[np.array(c, copy=True) for c in cache] for _ in range(2)]
+        wrap = ort.OrtValue.ortvalue_from_numpy
+        self._bindings = []
+        for i in (0, 1):
+            b = sess.io_binding()
+            for name, arr in self._small.items():
+                b.bind_ortvalue_input(name, wrap(arr))
+            for name, arr in zip(self._CACHE_IN, sets[i], strict=True):
+                b.bind_ortvalue_input(name, wrap(arr))
+            b.bind_ortvalue_output(sess.get_outputs()[0].name, wrap(self.act))
+            for name, arr in zip(self._CACHE_OUT, sets[1 - i], strict=True):
+                b.bind_ortvalue_output(name, wrap(arr))
+            self._bindings.append(b)
+        self._sets = sets  # the bindings point into these arrays: keep them alive
+        self._turn = 0
+
+    def __call__(self, prev_act, emb, obs, t) -> np.ndarray:
+        small = self._small
+        small["prev_act"][...] = prev_act
+        small["emb"][...] = emb
+        small["obs"][...] = obs
+        small["t"][...] = t
+        self.sess.run_with_iobinding(self._bindings[self._turn])
+        self._turn ^= 1
+        return self.act.copy()
+
 
 # --------------------------------------------------------------------------------------------
 # policies
@@ -299,9 +349,8 @@ class SequencePolicy(_Base):
         if cfg.mode == "banded":
             self._use_onnx = self.backend == "onnx" or (self.backend == "auto" and b == 1 and _has_ort())
             if self._use_onnx:
-                self.onnx_step()
                 k, v, cv = self.model.init_cache(b)
-                self._cache = [k.numpy(), v.numpy(), cv.numpy()]
+                self._rolling = self.onnx_step().rolling(k.numpy(), v.numpy(), cv.numpy())
             else:
                 self._ring = self.model.init_ring(b)
             self._et = torch.from_numpy(self._e)
@@ -319,8 +368,7 @@ class SequencePolicy(_Base):
         x = self._check_obs(obs)
         emb = self._e if self.cfg.emb_dim else np.zeros((len(x), 1), np.float32)
         if self.cfg.mode == "banded" and self._use_onnx:
-            a, k, v, cv = self.onnx_step()(self._prev, emb, x, self._t, *self._cache)
-            self._cache = [k, v, cv]
+            a = self._rolling(self._prev, emb, x, self._t)
         elif self.cfg.mode == "banded":
             with torch.inference_mode():
                 a = self.model.step_ring(torch.from_numpy(self._prev), torch.from_numpy(emb), torch.from_numpy(x),

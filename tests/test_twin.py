@@ -193,3 +193,16 @@ def test_every_1khz_imu_sample_is_published_including_the_read_back_mid_tick_one
     n = min(len(samples), len(expected))
     np.testing.assert_array_equal(np.array(samples[:n], dtype=np.float32), np.array(expected[:n]))
     assert np.abs(np.array(expected)).max() > 1e-3  # the rates moved: the comparison has teeth
+
+
+def test_bench_twin_reports_the_rates_and_the_pieces():
+    """The benchmark's plumbing (not its speed, which is the machine's): fields, counts, a standing twin."""
+    from eat_deploy.bench.twin import measure, pieces
+
+    r = measure(seconds=0.5, rounds=2)
+    assert r["rtf"] > 0 and r["raw_rtf"] > 0 and r["rtf_min"] <= r["rtf"] and r["rounds"] == 2
+    assert 2560 <= r["messages_per_sim_s"] <= 2580 and not r["fallen"]
+    p = pieces(seconds=0.2)
+    loop = p["loop_us_per_sim_ms"]
+    assert set(loop) == {"full", "without_imu", "without_imu_and_state", "raw_mj_step"}
+    assert all(v > 0 for v in [*loop.values(), *p["alone_us_per_call"].values()])

@@ -76,3 +76,46 @@ def measure(seconds: float = 10.0, rounds: int = 5) -> dict:
         "fallen": bool(twin.fallen()),
         "core": core,
     }
+
+
+def _per_call_us(fn, n: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def pieces(seconds: float = 2.0) -> dict:
+    """Where the loop's time goes: each piece alone (µs per call), and the loop with pieces switched off
+    (µs of wall time per simulated ms), so that the cost of a piece inside the loop is a difference."""
+    _one_core()
+    twin = Twin()
+    server = TwinServer(twin, lcm.LCM("memq://"))
+    twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE, np.full(12, robot.POLICY_KP),
+                                            np.full(12, robot.POLICY_KD)))
+    server.advance(0.5)
+    m, d = twin.model, twin.data
+    alone = {
+        "mj_step": _per_call_us(lambda: mujoco.mj_step(m, d), 4000),
+        "twin_state": _per_call_us(twin.state, 20000),
+        "twin_imu": _per_call_us(twin.imu, 20000),
+        "publish_state": _per_call_us(server.publish_state, 20000),
+        "publish_imu": _per_call_us(server.publish_imu, 20000),
+        "pd_update": _per_call_us(lambda: twin._pd.update(d), 20000),
+    }
+
+    def loop_us_per_ms() -> float:
+        t0 = time.perf_counter()
+        server.advance(seconds)
+        return (time.perf_counter() - t0) / seconds / 1e3 * 1e6
+
+    in_loop = {"full": loop_us_per_ms()}
+    server.publish_imu = lambda late=False: None
+    in_loop["without_imu"] = loop_us_per_ms()
+    server.publish_state = lambda: None
+    in_loop["without_imu_and_state"] = loop_us_per_ms()
+    in_loop["raw_mj_step"] = _raw_seconds(twin, seconds) / seconds / 1e3 * 1e6
+    server.close()
+    return {"alone_us_per_call": {k: round(v, 2) for k, v in alone.items()},
+            "loop_us_per_sim_ms": {k: round(v, 1) for k, v in in_loop.items()}}

@@ -121,11 +121,12 @@ def twin(
 def bench_twin(
     seconds: Annotated[float, typer.Option(help="Simulated seconds per measurement.")] = 10.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    by_piece: Annotated[bool, typer.Option("--pieces", help="Time the loop's parts instead (µs).")] = False,
 ) -> None:
     """Real-time factor of the twin server loop (PD every step, robot publishing rates), one core."""
-    from eat_deploy.bench.twin import measure
+    from eat_deploy.bench.twin import measure, pieces
 
-    result = measure(seconds)
+    result = pieces() if by_piece else measure(seconds)
     if json_out:
         print(json.dumps(result))
     else:

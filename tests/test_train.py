@@ -162,3 +162,30 @@ def test_ddp_two_processes(dataset, tmp_path):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["training"]["world_size"] == 2
     load_policy(out)
+
+
+def test_ctrl_c_saves_the_steps_done_and_resume_continues(dataset, tmp_path):
+    """A real SIGINT to `eat-deploy train` between periodic saves: nothing trained is lost."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "eat_deploy.cli", "train", "--model", "eabc", "--data", str(dataset),
+           "--out", str(out), "--steps", "1000000", "--save-every", "1000000", "--hidden", "64,64",
+           "--threads", "1", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 60
+    while not (out / "log.jsonl").is_file() or (out / "log.jsonl").stat().st_size == 0:
+        assert time.time() < deadline and proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in err
+    step = json.loads((out / "train_state.json").read_text())["step"]
+    assert step > 0  # no periodic save ran: the Ctrl-C path saved
+    cfg = TrainConfig(model="eabc", steps=step + 5, save_every=1000000, **{**TINY, "hidden": [64, 64]})
+    res = train(cfg, dataset, out, resume=True, progress=False, log=lambda m: None)
+    assert res["steps"] == step + 5

@@ -369,6 +369,12 @@ def train(cfg: TrainConfig, data_path: Path, out: Path, *, resume: bool = False,
         elif "val" not in history[-1]:
             history[-1]["val"] = val_loss()
         save(final=True)
+    except KeyboardInterrupt:
+        elapsed = time.time() - t_start
+        save()  # Ctrl-C keeps every finished step; --resume continues from here
+        if rank == 0:
+            log(f"interrupted at step {step}: checkpoint saved to {out}, continue with --resume")
+        raise
     finally:
         if prog:
             prog.stop()

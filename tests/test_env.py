@@ -179,6 +179,20 @@ def test_mixed_shapes_in_one_batch():
     assert np.all(np.isfinite(obs))
 
 
+def test_each_env_simulates_its_own_model():
+    """The batch shares one model with per-env fields expanded: every field must equal the env's model."""
+    import mujoco.batch
+
+    e2 = Embodiment(0.4, 0.3, 0.15)
+    env = LeggedEnv([PAPER_STOCK, e2, PAPER_STOCK], seed=2)
+    for i, model in enumerate(env.models):
+        seen = env.batch.get_model(i)
+        for name in mujoco.batch.MODEL_FIELDS:
+            if "." not in name:
+                np.testing.assert_array_equal(getattr(seen, name), getattr(model, name), err_msg=f"env {i} {name}")
+    assert env.friction[0] != env.friction[2]  # randomised per env, not per shape
+
+
 def test_env_matches_the_twin():
     """Same model builder, same PD law, same commands: the same motion within a stated tolerance.
 

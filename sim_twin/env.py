@@ -245,7 +245,7 @@ class LeggedEnv:
         self.friction, self.added_mass = fric, mass
         for i, e in enumerate(self.embodiments):
             if e not in cache:
-                cache[e] = build_model(e, FLAT, self.cfg.dt)
+                cache[e] = build_model(e, FLAT, self.cfg.dt, imu=False)
                 _check_torque_actuators(cache[e])
             m = copy.copy(cache[e])
             floor = m.geom("floor").id

@@ -159,8 +159,13 @@ def _add_terrain(spec: mujoco.MjSpec, terrain: Terrain) -> None:
         )
 
 
-def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT) -> mujoco.MjSpec:
-    """The MjSpec of a Mini Cheetah of shape ``e`` on ``terrain`` with physics step ``dt``."""
+def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT,
+               imu: bool = True) -> mujoco.MjSpec:
+    """The MjSpec of a Mini Cheetah of shape ``e`` on ``terrain`` with physics step ``dt``.
+
+    ``imu``: add the IMU sensors (the twin's MicroStrain).  The training environment reads no
+    sensor and builds without them: their history buffers cost ~25 % of its batched step.
+    """
     spec = mujoco.MjSpec()
     spec.modelname = "mini_cheetah"
     spec.compiler.degree = False
@@ -202,6 +207,17 @@ def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAU
             biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0.0] * 10,
             ctrllimited=False, forcelimited=True, forcerange=[-limit, limit],
         )
+    if imu:
+        _add_imu(spec, dt)
+    qpos = np.concatenate([[0, 0, z0, 1, 0, 0, 0], robot.DEFAULT_POSE])
+    spec.add_key(name="default", qpos=qpos.tolist())
+    spec.add_key(name="stand", qpos=np.concatenate([[0, 0, stand_height(e, robot.STAND_POSE), 1, 0, 0, 0],
+                                                     robot.STAND_POSE]).tolist())
+    return spec
+
+
+def _add_imu(spec: mujoco.MjSpec, dt: float) -> None:
+    """The MicroStrain's readings at the site ``imu``, and the same one IMU period late."""
     # the MicroStrain's readings, adjacent in sensordata in its message's order (quat, omega, acc)
     # so that one slice is one IMU sample, all taken at the same instant
     spec.add_sensor(name="imu_quat", type=mujoco.mjtSensor.mjSENS_FRAMEQUAT,
@@ -217,16 +233,12 @@ def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAU
         late = spec.add_sensor(name=f"imu_{name}_late", type=kind, objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu")
         late.delay = robot.IMU_PERIOD
         late.nsample = math.ceil(robot.IMU_PERIOD / dt - 1e-9) + 1
-    qpos = np.concatenate([[0, 0, z0, 1, 0, 0, 0], robot.DEFAULT_POSE])
-    spec.add_key(name="default", qpos=qpos.tolist())
-    spec.add_key(name="stand", qpos=np.concatenate([[0, 0, stand_height(e, robot.STAND_POSE), 1, 0, 0, 0],
-                                                     robot.STAND_POSE]).tolist())
-    return spec
 
 
-def build_model(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT) -> mujoco.MjModel:
+def build_model(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT,
+                imu: bool = True) -> mujoco.MjModel:
     """Compiled model; see :func:`build_spec`."""
-    return build_spec(e, terrain, dt).compile()
+    return build_spec(e, terrain, dt, imu).compile()
 
 
 def total_mass(model: mujoco.MjModel) -> float:

@@ -782,13 +782,16 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
 
 def bench_env_numbers(num_envs: int = 256, steps: int = 200, nthread: int = 2, dt: float = 0.005,
-                      decimation: int = 4) -> dict:
+                      decimation: int = 4, rounds: int = 3) -> dict:
     """Time the env loop, then replay its recorded torques open-loop with ``mujoco.rollout``.
 
     The replay is "the same physics with plain mj_step and no Python in the loop": the same
-    models, initial states and per-substep controls, stepped by C threads only.
+    models, initial states and per-substep controls, stepped by C threads only.  The steps are
+    split into ``rounds`` pairs (env, then its replay) and each figure is the median over the
+    pairs, so one burst of load from elsewhere on a shared VM spoils a pair, not the result.
     """
     import copy
+    import statistics
 
     import mujoco
     from mujoco import rollout
@@ -802,31 +805,37 @@ def bench_env_numbers(num_envs: int = 256, steps: int = 200, nthread: int = 2, d
         env.step(env.random_actions(0.5))
     env.reset()
     env.push_every = 0
-    acts = [env.random_actions(0.5) for _ in range(steps)]
     m = env.models[0]
     kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    init = np.zeros((num_envs, mujoco.mj_stateSize(m, kind)))
-    d = mujoco.MjData(m)
-    for i in range(num_envs):
-        d.qpos[:], d.qvel[:] = env.qpos[i], env.qvel[i]
-        mujoco.mj_getState(m, d, init[i], kind)
-    env.ctrl_log = []
-    t = time.perf_counter()
-    for a in acts:
-        env.step(a)
-    wall_env = time.perf_counter() - t
-    ctrls = np.stack(env.ctrl_log, axis=1)
-    env.ctrl_log = None
     models = [copy.copy(x) for x in env.models]
     datas = [mujoco.MjData(m) for _ in range(nthread)]
+    per = max(1, steps // rounds)
+    sps, raws = [], []
     with rollout.Rollout(nthread=nthread) as r:
-        r.rollout(models, datas, init, ctrls[:, :8])
-        t = time.perf_counter()
-        r.rollout(models, datas, init, ctrls)
-        wall_raw = time.perf_counter() - t
-    sps = num_envs * steps / wall_env
-    raw = num_envs * steps / wall_raw
-    return {"steps_per_s": round(sps), "raw_steps_per_s": round(raw), "ratio": round(sps / raw, 3),
+        for _ in range(rounds):
+            acts = [env.random_actions(0.5) for _ in range(per)]
+            init = np.zeros((num_envs, mujoco.mj_stateSize(m, kind)))
+            d = mujoco.MjData(m)
+            for i in range(num_envs):
+                d.qpos[:], d.qvel[:] = env.qpos[i], env.qvel[i]
+                mujoco.mj_getState(m, d, init[i], kind)
+            env.ctrl_log = []
+            t = time.perf_counter()
+            for a in acts:
+                env.step(a)
+            wall_env = time.perf_counter() - t
+            ctrls = np.stack(env.ctrl_log, axis=1)
+            env.ctrl_log = None
+            r.rollout(models, datas, init, ctrls[:, :8])  # warm the pool and caches
+            t = time.perf_counter()
+            r.rollout(models, datas, init, ctrls)
+            wall_raw = time.perf_counter() - t
+            sps.append(num_envs * per / wall_env)
+            raws.append(num_envs * per / wall_raw)
+    ratios = [a / b for a, b in zip(sps, raws, strict=True)]
+    raw = statistics.median(raws)
+    return {"steps_per_s": round(statistics.median(sps)), "raw_steps_per_s": round(raw),
+            "ratio": round(statistics.median(ratios), 3), "ratio_min": round(min(ratios), 3), "rounds": rounds,
             "num_envs": num_envs, "nthread": nthread, "dt": dt, "decimation": decimation,
             "physics_steps_per_s_raw": round(raw * decimation)}
 

@@ -164,7 +164,7 @@ def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAU
     """The MjSpec of a Mini Cheetah of shape ``e`` on ``terrain`` with physics step ``dt``.
 
     ``imu``: add the IMU sensors (the twin's MicroStrain).  The training environment reads no
-    sensor and builds without them: their history buffers cost ~25 % of its batched step.
+    sensor and builds without them: they cost ~20 % of its batched step (docs/performance.md).
     """
     spec = mujoco.MjSpec()
     spec.modelname = "mini_cheetah"

@@ -205,10 +205,13 @@ def test_republish_filter_seek_loop_and_speed(run_log):
     lc = lcm.LCM("memq://")
     got: list[tuple[str, bytes]] = []
     lc.subscribe(".*", lambda ch, data: got.append((ch, data)))
-    chosen = select(events, "spi_.*", start_s=0.3)
+    # seek a third into the log: its wall-clock length depends on how fast this machine ran the demo
+    start_s = (events[-1].timestamp - events[0].timestamp) / 1e6 / 3
+    chosen = select(events, "spi_.*", start_s=start_s)
     assert chosen and all(e.channel == "spi_debug_cmd" for e in chosen)
-    assert all(e.timestamp >= events[0].timestamp + 300_000 for e in chosen)
-    res = republish(events, lc, speed=0, channel_regex="spi_.*", start_s=0.3, loops=2,
+    assert all(e.timestamp >= events[0].timestamp + start_s * 1e6 for e in chosen)
+    assert len(chosen) < sum(e.channel == "spi_debug_cmd" for e in events)  # the seek skipped some
+    res = republish(events, lc, speed=0, channel_regex="spi_.*", start_s=start_s, loops=2,
                     on_event=lambda e: lc.handle_timeout(0))
     while lc.handle_timeout(0) > 0:
         pass

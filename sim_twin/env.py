@@ -6,8 +6,10 @@ Each env has its own ``MjModel`` in :attr:`LeggedEnv.models` (shape, friction an
 differ per env; all come from :func:`sim_twin.model.build_model`, so they have identical
 sizes), but the batch runs one shared model with the fields that differ *expanded* per
 simulation: one model stays in cache, which measured ~6 % faster than one model per
-simulation (``set_models``).  The actuation law :func:`sim_twin.actuation.joint_torque` is evaluated batched in
-NumPy before *every* physics substep, exactly as :class:`sim_twin.twin.Twin` does.
+simulation (``set_models``); only ``stat.meaninertia`` (a solver tolerance scale) cannot be
+expanded and is the first env's.  The env's models carry no IMU sensors (it reads none).
+The actuation law :func:`sim_twin.actuation.joint_torque` is evaluated batched in NumPy
+before *every* physics substep, exactly as :class:`sim_twin.twin.Twin` does.
 
 Contacts are read kinematically (flat ground at z = 0): a foot is in contact when its sphere
 centre is within ``contact_margin`` of the ground, the trunk touches when the lowest corner

@@ -189,3 +189,18 @@ def test_ctrl_c_saves_the_steps_done_and_resume_continues(dataset, tmp_path):
     cfg = TrainConfig(model="eabc", steps=step + 5, save_every=1000000, **{**TINY, "hidden": [64, 64]})
     res = train(cfg, dataset, out, resume=True, progress=False, log=lambda m: None)
     assert res["steps"] == step + 5
+
+
+def test_embodiment_jitter_is_one_draw_per_window_and_off_for_validation():
+    from eat_deploy.learning.train import _jitter
+
+    e = np.tile(np.array([0.3, 0.2, 0.25], np.float32), (64, 40, 1))
+    cfg = TrainConfig(model="eat", emb_noise=0.015)
+    out = _jitter(e, cfg, np.random.default_rng(0), "train")
+    assert out.dtype == np.float32 and out.shape == e.shape
+    assert np.allclose(out, out[:, :1])  # constant within a window, as e is within an episode
+    assert 0.01 < float((out[:, 0] - e[:, 0]).std()) < 0.02  # one draw per window, about the requested size
+    assert np.array_equal(_jitter(e, cfg, np.random.default_rng(0), "val"), e)
+    assert np.array_equal(_jitter(e, TrainConfig(model="eat"), np.random.default_rng(0), "train"), e)
+    steps = _jitter(e[:, 0], cfg, np.random.default_rng(1), "train")  # EABC: (B, 3)
+    assert steps.shape == (64, 3) and not np.array_equal(steps, e[:, 0])

@@ -40,6 +40,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         shapes: str = typer.Option("", help="train only on these shapes of the dataset (ld8, 'T,F,H;...')"),
         max_trajectories: int = typer.Option(0, help="use at most this many trajectories per shape"),
         seed: int = typer.Option(0),
+        emb_noise: float = typer.Option(0.0, help="embodiment jitter in metres, added to e per window (0: off)"),
         save_every: int = typer.Option(250),
         threads: int = typer.Option(0, help="torch threads per process (0: torch default)"),
         device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda"),
@@ -64,7 +65,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                           n_head=heads, dropout=dropout, hidden=hid, batch_size=batch_size, steps=steps,
                           minutes=minutes, lr=lr, warmup=warmup, seed=seed, shapes=shapes,
                           max_trajectories=max_trajectories, save_every=save_every, threads=threads,
-                          device=device)
+                          device=device, emb_noise=emb_noise)
         try:
             from eat_deploy.policy.gpt import GPTConfig
 

@@ -26,6 +26,7 @@ METHODS = [
     ("eat-ld", "EAT trained on LD (8 shapes)", "ablation"),
     ("eat-ld5k", "EAT trained on LD-5k (8 shapes, 5x data)", "ablation"),
     ("eat-ld10k", "EAT trained on LD-10k (8 shapes, 10x data)", "ablation"),
+    ("eat-jitter", "EAT fine-tuned with embodiment jitter (σ 1.5 cm), not in the paper", "ablation"),
 ]
 CONDITIONS = ("clean", "noisy")
 #: methods whose evaluation is too costly for the full protocol on 2 cores: at most this many trials

@@ -48,6 +48,9 @@ class TrainConfig:
     warmup: int = 200
     min_lr_frac: float = 0.1
     grad_clip: float = 0.25
+    #: embodiment jitter [m]: Gaussian noise added to e per training window (0: off, the paper), so that
+    #: nearby bodies must mean nearby actions (an experiment for EAT's weakness between training shapes)
+    emb_noise: float = 0.0
     seed: int = 0
     shapes: str = ""  # keep only these shapes of the dataset (grid name or 'T,F,H;...')
     max_trajectories: int = 0  # per shape; 0: all
@@ -159,16 +162,25 @@ def batch_loss(model, cfg: TrainConfig, data: WindowData, rng, device, split: st
 
     raw = model.module if hasattr(model, "module") else model
     if cfg.model == "eabc":
-        o, a, e = (torch.from_numpy(x).to(device) for x in data.sample_steps(rng, cfg.eabc_batch(), split))
+        o, a, e = data.sample_steps(rng, cfg.eabc_batch(), split)
+        o, a, e = (torch.from_numpy(x).to(device) for x in (o, a, _jitter(e, cfg, rng, split)))
         pred = model(o, e)
         return (((pred - a) / raw.act_std) ** 2).mean()
     o, a, e, t, v = data.sample(rng, cfg.batch_size, cfg.context_len(), split)
-    o, a, e = (torch.from_numpy(x).to(device) for x in (o, a, e))
+    o, a, e = (torch.from_numpy(x).to(device) for x in (o, a, _jitter(e, cfg, rng, split)))
     t, v = torch.from_numpy(t).to(device), torch.from_numpy(v).to(device)
     pred = model(o, a, e if cfg.model == "eat" else None, t, v)
     err = (((pred - a) / raw.act_std) ** 2).mean(-1)
     w = v.float()
     return (err * w).sum() / w.sum().clamp(min=1.0)
+
+
+def _jitter(e: np.ndarray, cfg: TrainConfig, rng: np.random.Generator, split: str) -> np.ndarray:
+    """e plus ``cfg.emb_noise`` Gaussian noise, one draw per window (e is fixed within an episode)."""
+    if cfg.emb_noise <= 0 or split != "train":
+        return e
+    shape = (e.shape[0], *([1] * (e.ndim - 2)), e.shape[-1])
+    return (e + rng.normal(0.0, cfg.emb_noise, shape)).astype(np.float32)
 
 
 def lr_at(cfg: TrainConfig, progress: float, step: int) -> float:

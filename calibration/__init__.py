@@ -31,6 +31,19 @@ class TorsoMapping:
         return self.torso_reference_m + (hip_to_hip - self.hip_to_hip_at_reference_m) / self.hip_to_hip_per_torso
 
 
+def read_json(path: Path, what: str, error: type[ValueError]) -> object:
+    """Parsed JSON of a calibration file; an unreadable or malformed file raises ``error`` with one
+    line naming the file (the CLI shows it without a traceback)."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+
+
 @cache
 def load_torso_mapping(path: Path | None = None) -> TorsoMapping:
     """Read ``torso_mapping.json`` (or another file of the same schema)."""

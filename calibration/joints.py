@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration import DATA_DIR
+from calibration import DATA_DIR, read_json
 from sim_twin import robot
 
 FORMAT = "eat-deploy joint offsets"
@@ -57,12 +57,7 @@ def load_offsets(path: str | Path | None = None) -> np.ndarray:
     if path is None and not p.exists():
         _loaded = np.zeros(robot.NUM_JOINTS)
         return _loaded.copy()
-    try:
-        raw = json.loads(p.read_text())
-    except OSError as exc:
-        raise OffsetError(f"cannot read joint offsets {p}: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise OffsetError(f"{p} is not valid JSON: {exc}") from None
+    raw = read_json(p, "joint offsets", OffsetError)
     if not isinstance(raw, dict) or "offsets" not in raw:
         raise OffsetError(f'{p}: a joint offsets file needs an "offsets": [12 numbers] key')
     try:

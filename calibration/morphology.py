@@ -26,7 +26,7 @@ import json
 import time
 from pathlib import Path
 
-from calibration import DATA_DIR, load_torso_mapping
+from calibration import DATA_DIR, load_torso_mapping, read_json
 from sim_twin.embodiment import Embodiment, EmbodimentError
 
 FORMAT = "eat-deploy morphology record"
@@ -146,12 +146,7 @@ def read_record(path: str | Path) -> tuple[Embodiment, dict]:
     measured lengths, date, operator) are kept as metadata.
     """
     path = Path(path)
-    try:
-        record = json.loads(path.read_text())
-    except OSError as exc:
-        raise MorphologyError(f"cannot read morphology record {path}: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise MorphologyError(f"{path} is not valid JSON: {exc}") from None
+    record = read_json(path, "morphology record", MorphologyError)
     if not isinstance(record, dict) or "embodiment" not in record:
         raise MorphologyError(f'{path}: a morphology record needs an "embodiment": [T, F, H] key (metres)')
     values = record["embodiment"]

@@ -18,7 +18,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from calibration import DATA_DIR
+from calibration import DATA_DIR, read_json
 
 DEFAULT_CATALOGUE = DATA_DIR / "parts_catalogue.json"
 FORMAT = "eat-deploy parts catalogue"
@@ -135,17 +135,7 @@ class Catalogue:
 def load_catalogue(path: str | Path | None = None) -> Catalogue:
     """Read and validate a parts catalogue (default ``calibration/data/parts_catalogue.json``)."""
     path = Path(path) if path is not None else DEFAULT_CATALOGUE
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CatalogueError(f"cannot read parts catalogue {path}: {exc.strerror or exc}") from None
-    try:
-        raw = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CatalogueError(
-            f"{path.name}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
-        ) from None
-    return parse_catalogue(raw, source=str(path))
+    return parse_catalogue(read_json(path, "parts catalogue", CatalogueError), source=str(path))
 
 
 def parse_catalogue(raw: object, source: str = "<memory>") -> Catalogue:

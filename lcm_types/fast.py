@@ -181,9 +181,7 @@ def encode_microstrain(
         raise _field_error(_MICROSTRAIN_FIELDS, values, _SIZES_MICROSTRAIN, exc) from exc
     if flat.size != 13 or len(quat) != 4:
         raise _field_error(_MICROSTRAIN_FIELDS, values, _SIZES_MICROSTRAIN, ValueError(flat.size))
-    return (
-        _FP_MICROSTRAIN + flat.astype(_BE_F4).tobytes() + _PACKETS.pack(int(good_packets), int(bad_packets))
-    )
+    return encode_microstrain_sample(flat, int(good_packets), int(bad_packets))
 
 
 def encode_microstrain_sample(sample: np.ndarray, good_packets: int, bad_packets: int) -> bytes:

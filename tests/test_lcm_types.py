@@ -334,6 +334,7 @@ def test_fast_microstrain(seed):
     ref = msg.encode()
     assert fast.encode_microstrain(quat, rpy, omega, acc, good, bad) == ref
     assert fast.encode_microstrain(quat.tolist(), rpy, omega, acc, np.int64(good), np.int64(bad)) == ref
+    assert fast.encode_microstrain_sample(np.concatenate([quat, rpy, omega, acc]), good, bad) == ref
     assert len(ref) == fast.MICROSTRAIN_SIZE
 
 

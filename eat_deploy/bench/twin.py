@@ -25,6 +25,16 @@ def _one_core() -> int | None:
         return None
 
 
+def _standing_server() -> tuple[Twin, TwinServer]:
+    """A stock twin behind a memq:// server, holding a PD stand (policy gains), settled 0.5 s."""
+    twin = Twin()
+    server = TwinServer(twin, lcm.LCM("memq://"))
+    twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE, np.full(12, robot.POLICY_KP),
+                                            np.full(12, robot.POLICY_KD)))
+    server.advance(0.5)
+    return twin, server
+
+
 def _raw_seconds(twin: Twin, seconds: float) -> float:
     """Wall time of ``mj_step(nstep=...)`` over ``seconds`` from the twin's current state and controls."""
     kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -47,11 +57,7 @@ def measure(seconds: float = 10.0, rounds: int = 5) -> dict:
     spoils one pair, not the result.  ``rtf_min`` / ``ratio_min`` report the worst pair.
     """
     core = _one_core()
-    twin = Twin()
-    server = TwinServer(twin, lcm.LCM("memq://"))
-    twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE, np.full(12, robot.POLICY_KP),
-                                            np.full(12, robot.POLICY_KD)))
-    server.advance(0.5)  # settle onto the feet
+    twin, server = _standing_server()
     chunk = seconds / rounds
     rtfs, raws, published = [], [], 0
     for _ in range(rounds):
@@ -90,11 +96,7 @@ def pieces(seconds: float = 2.0) -> dict:
     """Where the loop's time goes: each piece alone (µs per call), and the loop with pieces switched off
     (µs of wall time per simulated ms), so that the cost of a piece inside the loop is a difference."""
     _one_core()
-    twin = Twin()
-    server = TwinServer(twin, lcm.LCM("memq://"))
-    twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE, np.full(12, robot.POLICY_KP),
-                                            np.full(12, robot.POLICY_KD)))
-    server.advance(0.5)
+    twin, server = _standing_server()
     m, d = twin.model, twin.data
     alone = {
         "mj_step": _per_call_us(lambda: mujoco.mj_step(m, d), 4000),

@@ -811,11 +811,11 @@ def bench_env_numbers(num_envs: int = 256, steps: int = 200, nthread: int = 2, d
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     per = max(1, steps // rounds)
     sps, raws = [], []
+    d = mujoco.MjData(m)  # to read each env's start state in rollout's format
     with rollout.Rollout(nthread=nthread) as r:
         for _ in range(rounds):
             acts = [env.random_actions(0.5) for _ in range(per)]
             init = np.zeros((num_envs, mujoco.mj_stateSize(m, kind)))
-            d = mujoco.MjData(m)
             for i in range(num_envs):
                 d.qpos[:], d.qvel[:] = env.qpos[i], env.qvel[i]
                 mujoco.mj_getState(m, d, init[i], kind)

@@ -203,10 +203,6 @@ class OnnxStep:
         so.log_severity_level = 3
         self.sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
 
-    def __call__(self, prev_act, emb, obs, t, k, v, valid):
-        return self.sess.run(None, {"prev_act": prev_act, "emb": emb, "obs": obs, "t": t, "k_cache": k,
-                                    "v_cache": v, "cache_valid": valid})
-
     def rolling(self, k, v, valid) -> RollingStep:
         """A stateful step starting from this cache (the control loop's path)."""
         return RollingStep(self.sess, (k, v, valid))

@@ -13,8 +13,11 @@ before *every* physics substep, exactly as :class:`sim_twin.twin.Twin` does.
 
 Contacts are read kinematically (flat ground at z = 0): a foot is in contact when its sphere
 centre is within ``contact_margin`` of the ground, the trunk touches when the lowest corner
-of its box does.  This avoids walking MuJoCo's contact list in Python and is exact enough on
-the flat task (the only terrain this environment supports).
+of its box does.  Feet and trunk come from qpos by the robot's leg kinematics, not from
+MuJoCo's derived fields: the batch then binds only state rows and runs non-persistent (one
+MjData per thread), which halves the cost of its step at 256 envs (docs/performance.md).
+This avoids walking MuJoCo's contact list in Python and is exact enough on the flat task
+(the only terrain this environment supports).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 from sim_twin import kinematics, robot
 from sim_twin.actuation import joint_torque
 from sim_twin.embodiment import PAPER_STOCK, Embodiment
-from sim_twin.model import FOOT_GEOMS, TRUNK_GEOM, build_model
+from sim_twin.model import TRUNK_GEOM, build_model
 from sim_twin.policy_io import (
     ACT_DIM,
     ACTION_CLIP,
@@ -200,17 +203,17 @@ class LeggedEnv:
         self.obs_dim = OBS_DIM + (3 if cfg.observe_command else 0)
         self.max_episode_length = cfg.max_episode_length
         self._build_models()
-        self.batch = mujoco.batch.Batch(self.models[0], nsim=n, nthread=cfg.nthread, persistent=True)
+        # not persistent: one MjData per thread, not per env, keeps the step in cache (2x faster
+        # at 256 envs, bit-identical); nothing derived is bound, the env reads only state rows
+        self.batch = mujoco.batch.Batch(self.models[0], nsim=n, nthread=cfg.nthread, persistent=False)
         self._expand_per_env_fields()
         self.qpos = self.batch.bind("qpos")
         self.qvel = self.batch.bind("qvel")
         self.ctrl = self.batch.bind("ctrl")
-        self.geom_xpos = self.batch.bind("geom_xpos")
-        self.geom_xmat = self.batch.bind("geom_xmat")
-        m = self.models[0]
-        self._trunk = m.geom(TRUNK_GEOM).id
-        self._feet = np.array([m.geom(g).id for g in FOOT_GEOMS])
-        self._trunk_half = np.array([[m.geom_size[self._trunk]] for m in self.models])[:, 0]  # (N, 3)
+        trunk = self.models[0].geom(TRUNK_GEOM).id
+        self._trunk_half = np.array([m.geom_size[trunk] for m in self.models])  # (N, 3)
+        self._hips = np.array([e.hip_positions() for e in self.embodiments])  # (N, 4, 3) trunk frame
+        self._shanks = np.array([e.shanks for e in self.embodiments])  # (N, 4)
         self._z0 = np.array([m.key("default").qpos[2] for m in self.models])
         self.height_target = np.array([base_height_target(e) for e in self.embodiments])
         self.kp = np.full(ACT_DIM, cfg.kp)
@@ -299,18 +302,26 @@ class LeggedEnv:
 
     # --- observation ------------------------------------------------------------------------
     def base_state(self) -> dict[str, np.ndarray]:
-        """Body-frame velocities, gravity and joints from the state rows (no derived fields)."""
+        """Body-frame velocities, gravity, joints and world foot centres from the state rows.
+
+        Everything comes from qpos / qvel at the current instant (no MuJoCo derived fields): the
+        feet by the robot's own leg kinematics (``sim_twin.kinematics``) from the model's hips.
+        """
         quat = self.qpos[:, 3:7]
         rot = _quat_to_mat(quat)
-        v_body = np.einsum("nji,nj->ni", rot, self.qvel[:, :3])
+        pos = self.qpos[:, :3].copy()
+        q = self.qpos[:, 7:].copy()
+        feet_body = self._hips + kinematics.foot_position(q, self._shanks)  # (N, 4, 3)
         return {
-            "v_body": v_body,
+            "v_body": np.einsum("nji,nj->ni", rot, self.qvel[:, :3]),
             "omega_body": self.qvel[:, 3:6].copy(),
             "gravity": projected_gravity(quat),
-            "q": self.qpos[:, 7:].copy(),
+            "q": q,
             "qd": self.qvel[:, 6:].copy(),
             "quat": quat.copy(),
-            "pos": self.qpos[:, :3].copy(),
+            "pos": pos,
+            "rot": rot,
+            "feet": pos[:, None, :] + np.einsum("nij,nkj->nki", rot, feet_body),
         }
 
     def observe(self, s: dict | None = None) -> np.ndarray:
@@ -324,27 +335,22 @@ class LeggedEnv:
 
     # --- physics ------------------------------------------------------------------------------
     def physics(self, q_des: np.ndarray) -> None:
-        """``decimation`` substeps, the actuation law before each; kinematics current at the end."""
-        last = self.cfg.decimation - 1
-        for i in range(self.cfg.decimation):
+        """``decimation`` substeps, the actuation law before each."""
+        for _ in range(self.cfg.decimation):
             tau = joint_torque(self.qpos[:, 7:], self.qvel[:, 6:], q_des, self._zeros12, self.kp, self.kd,
                                self._zeros12)
             self.ctrl[:] = tau
             if self.ctrl_log is not None:
                 self.ctrl_log.append(tau)
-            # VEL, not POS: the next step continues from these stages, so they cost nothing extra
-            self.batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL if i == last else mujoco.mjtStage.mjSTAGE_NONE)
+            self.batch.step()
         self.torques = tau
 
-    def foot_contacts(self) -> np.ndarray:
-        z = self.geom_xpos[:, self._feet, 2]
-        return z < robot.FOOT_RADIUS + self.cfg.contact_margin
+    def foot_contacts(self, s: dict) -> np.ndarray:
+        return s["feet"][:, :, 2] < robot.FOOT_RADIUS + self.cfg.contact_margin
 
-    def trunk_contact(self) -> np.ndarray:
-        """Lowest corner of the trunk box at (or below) the ground."""
-        zc = self.geom_xpos[:, self._trunk, 2]
-        rz = self.geom_xmat[:, self._trunk].reshape(-1, 3, 3)[:, 2, :]  # world z row
-        low = zc - np.sum(np.abs(rz) * self._trunk_half, axis=1)
+    def trunk_contact(self, s: dict) -> np.ndarray:
+        """Lowest corner of the trunk box (centred on the trunk frame) at (or below) the ground."""
+        low = s["pos"][:, 2] - np.sum(np.abs(s["rot"][:, 2, :]) * self._trunk_half, axis=1)
         return low < 0.002
 
     # --- step ---------------------------------------------------------------------------------
@@ -356,9 +362,9 @@ class LeggedEnv:
         self.episode_length += 1
         self.total_steps += n
         s = self.base_state()
-        self.contacts = self.foot_contacts()
+        self.contacts = self.foot_contacts(s)
         up = -s["gravity"][:, 2]
-        terminated = self.trunk_contact() | (up < math.cos(math.radians(cfg.tilt_limit_deg)))
+        terminated = self.trunk_contact(s) | (up < math.cos(math.radians(cfg.tilt_limit_deg)))
         time_out = self.episode_length >= self.max_episode_length
         rew, terms = self.compute_reward(s)
         self.last_actions = self.actions.copy()
@@ -400,7 +406,7 @@ class LeggedEnv:
             "base_height": (s["pos"][:, 2] - self.height_target) ** 2,
             "heading": yaw_of(s["quat"]) ** 2,  # resets start at yaw 0
         }
-        feet_xy = self.geom_xpos[:, self._feet, :2]
+        feet_xy = s["feet"][:, :, :2]
         slip = np.sum((feet_xy - self.last_feet_xy) ** 2, axis=2) / cfg.policy_dt**2
         terms["feet_slip"] = np.sum(np.nan_to_num(slip) * self.contacts, axis=1)
         self.last_feet_xy = feet_xy.copy()

@@ -106,12 +106,11 @@ def test_feet_slip_term():
     """Squared horizontal speed of the feet in contact (off by default, scale 0)."""
     env = _one_env()
     env.step(np.zeros((1, 12)))
-    fake = np.array(env.geom_xpos)
-    fake[0, env._feet[0], 0] += 0.01  # 1 cm in one 20 ms policy step: 0.5 m/s
-    fake[0, env._feet[1], 1] += 0.01  # moves too, but is in the air
-    env.geom_xpos = fake
+    st = env.base_state()
+    st["feet"][0, 0, 0] += 0.01  # 1 cm in one 20 ms policy step: 0.5 m/s
+    st["feet"][0, 1, 1] += 0.01  # moves too, but is in the air
     env.contacts = np.array([[True, False, True, True]])
-    assert env.reward_terms(env.base_state())["feet_slip"] == pytest.approx(0.25)
+    assert env.reward_terms(st)["feet_slip"] == pytest.approx(0.25)
     assert "feet_slip" not in env.scales
 
 
@@ -218,3 +217,32 @@ def test_env_matches_the_twin():
     np.testing.assert_allclose(env.qpos[0, 3:7], twin.data.qpos[3:7], atol=0.02)
     np.testing.assert_allclose(env.qpos[0, 7:], twin.data.qpos[7:], atol=0.03)
     assert env.qpos[0, 2] > 0.15  # it did not just fall over in both
+
+
+def test_feet_and_trunk_from_qpos_match_mujoco():
+    """The env's kinematic feet and trunk corner equal MuJoCo's geoms, for mixed shapes and poses."""
+    import mujoco
+
+    from sim_twin.model import FOOT_GEOMS, TRUNK_GEOM
+
+    shapes = [PAPER_STOCK, Embodiment(0.2, 0.3, 0.15), Embodiment(0.4, 0.15, 0.3)]
+    env = LeggedEnv(shapes, 6, seed=3)
+    rng = np.random.default_rng(0)
+    quat = rng.normal(size=(6, 4))
+    env.qpos[:, 3:7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    env.qpos[:, :3] = rng.uniform(-0.5, 0.5, (6, 3))
+    env.qpos[:, 7:] = rng.uniform(-1.0, 1.0, (6, 12))
+    st = env.base_state()
+    for i, m in enumerate(env.models):
+        d = mujoco.MjData(m)
+        d.qpos[:] = env.qpos[i]
+        mujoco.mj_kinematics(m, d)
+        feet = np.array([d.geom(g).xpos for g in FOOT_GEOMS])
+        np.testing.assert_allclose(st["feet"][i], feet, atol=1e-12)
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        g = d.geom(TRUNK_GEOM)
+        low = (g.xpos + corners * m.geom(TRUNK_GEOM).size @ g.xmat.reshape(3, 3).T)[:, 2].min()
+        st["pos"][i, 2] -= low - 0.001  # move the trunk so its lowest corner sits 1 mm deep
+    assert env.trunk_contact(st).all()
+    st["pos"][:, 2] += 0.004  # 3 mm clear of the ground
+    assert not env.trunk_contact(st).any()

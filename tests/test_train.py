@@ -204,3 +204,19 @@ def test_embodiment_jitter_is_one_draw_per_window_and_off_for_validation():
     assert np.array_equal(_jitter(e, TrainConfig(model="eat"), np.random.default_rng(0), "train"), e)
     steps = _jitter(e[:, 0], cfg, np.random.default_rng(1), "train")  # EABC: (B, 3)
     assert steps.shape == (64, 3) and not np.array_equal(steps, e[:, 0])
+
+
+def test_embodiment_jitter_per_dimension():
+    from eat_deploy.learning.train import _jitter
+
+    e = np.tile(np.array([0.3, 0.2, 0.25], np.float32), (4000, 1))
+    out = _jitter(e, TrainConfig(model="eabc", emb_noise=[0.03, 0.0, 0.01]), np.random.default_rng(0), "train")
+    std = (out - e).std(0)
+    assert 0.027 < std[0] < 0.033 and std[1] == 0.0 and 0.009 < std[2] < 0.011
+
+
+def test_emb_noise_option_rejects_bad_input(dataset, tmp_path):
+    cmd = [sys.executable, "-m", "eat_deploy.cli", "train", "--data", str(dataset), "--out", str(tmp_path / "o"),
+           "--emb-noise", "0.01,0.02"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0 and "--emb-noise" in res.stderr and "Traceback" not in res.stderr

@@ -18,6 +18,17 @@ def _threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
+def _emb_noise(text: str) -> float | list[float]:
+    """``--emb-noise``: one sigma for all of e, or three (torso, front tibia, hind tibia), in metres."""
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (1, 3) or any(not 0.0 <= v < 0.1 for v in vals):
+        raise UserError(f"--emb-noise must be one sigma or torso,front,hind sigmas in [0, 0.1) m, got {text!r}")
+    return vals[0] if len(vals) == 1 else vals
+
+
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @app.command("train")
     def train_cmd(
@@ -40,7 +51,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         shapes: str = typer.Option("", help="train only on these shapes of the dataset (ld8, 'T,F,H;...')"),
         max_trajectories: int = typer.Option(0, help="use at most this many trajectories per shape"),
         seed: int = typer.Option(0),
-        emb_noise: float = typer.Option(0.0, help="embodiment jitter in metres, added to e per window (0: off)"),
+        emb_noise: str = typer.Option("0", help="embodiment jitter in metres added to e per window: one sigma, "
+                                      "or torso,front,hind (0: off)"),
         save_every: int = typer.Option(250),
         threads: int = typer.Option(0, help="torch threads per process (0: torch default)"),
         device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda"),
@@ -61,11 +73,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             hid = [int(x) for x in hidden.split(",") if x.strip()]
         except ValueError:
             raise UserError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+        noise = _emb_noise(emb_noise)
         cfg = TrainConfig(model=model, horizon=horizon, mode=mode, context=context, d_model=d_model, n_layer=layers,
                           n_head=heads, dropout=dropout, hidden=hid, batch_size=batch_size, steps=steps,
                           minutes=minutes, lr=lr, warmup=warmup, seed=seed, shapes=shapes,
                           max_trajectories=max_trajectories, save_every=save_every, threads=threads,
-                          device=device, emb_noise=emb_noise)
+                          device=device, emb_noise=noise)
         try:
             from eat_deploy.policy.gpt import GPTConfig
 

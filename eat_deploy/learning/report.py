@@ -77,7 +77,8 @@ def train_command(cfg_json: dict) -> str:
     if c.get("max_trajectories"):
         parts.append(f"--max-trajectories {c['max_trajectories']}")
     if c.get("emb_noise"):
-        parts.append(f"--emb-noise {c['emb_noise']}")
+        noise = c["emb_noise"]
+        parts.append(f"--emb-noise {','.join(map(str, noise)) if isinstance(noise, list) else noise}")
     if t.get("world_size", 1) > 1:
         parts.insert(0, f"torchrun --nproc_per_node {t['world_size']} -m eat_deploy.cli")
         parts[1] = parts[1].replace("eat-deploy ", "")

@@ -49,8 +49,9 @@ class TrainConfig:
     min_lr_frac: float = 0.1
     grad_clip: float = 0.25
     #: embodiment jitter [m]: Gaussian noise added to e per training window (0: off, the paper), so that
-    #: nearby bodies must mean nearby actions (an experiment for EAT's weakness between training shapes)
-    emb_noise: float = 0.0
+    #: nearby bodies must mean nearby actions (an experiment for EAT's weakness between training shapes);
+    #: one sigma for all of e, or three (torso, front tibia, hind tibia)
+    emb_noise: float | list = 0.0
     seed: int = 0
     shapes: str = ""  # keep only these shapes of the dataset (grid name or 'T,F,H;...')
     max_trajectories: int = 0  # per shape; 0: all
@@ -177,10 +178,11 @@ def batch_loss(model, cfg: TrainConfig, data: WindowData, rng, device, split: st
 
 def _jitter(e: np.ndarray, cfg: TrainConfig, rng: np.random.Generator, split: str) -> np.ndarray:
     """e plus ``cfg.emb_noise`` Gaussian noise, one draw per window (e is fixed within an episode)."""
-    if cfg.emb_noise <= 0 or split != "train":
+    sigma = np.broadcast_to(np.asarray(cfg.emb_noise, dtype=np.float64), (e.shape[-1],))
+    if not sigma.any() or split != "train":
         return e
     shape = (e.shape[0], *([1] * (e.ndim - 2)), e.shape[-1])
-    return (e + rng.normal(0.0, cfg.emb_noise, shape)).astype(np.float32)
+    return (e + rng.normal(0.0, 1.0, shape) * sigma).astype(np.float32)
 
 
 def lr_at(cfg: TrainConfig, progress: float, step: int) -> float:

@@ -61,6 +61,47 @@ def test_checkpoints_load_as_policies(trained):
         assert (rng is None) == (model == "transformer")
 
 
+def test_embodiment_outside_the_trained_range_is_clamped_unless_raw(trained, tmp_path):
+    from sim_twin.embodiment import Embodiment
+
+    for model in ("eat", "eabc"):
+        path = trained[model][0]
+        assert json.loads((path / "config.json").read_text())["embodiment_input"] == "clamp"
+        lo, hi = load_policy(path).embodiment_range()
+        outside = Embodiment(0.4, 0.15, 0.3)  # a tibia below anything the synthetic data holds
+        assert outside.front_tibia < lo[1]
+        nearest = Embodiment(*np.clip(outside.as_array(), lo, hi).tolist())
+        obs = np.random.default_rng(0).normal(size=(3, 45)).astype(np.float32)
+
+        def actions(pol, e, obs=obs):
+            pol.reset([e])
+            return np.stack([pol.act(o[None]) for o in obs])
+
+        pol = load_policy(path)
+        assert np.array_equal(actions(pol, outside), actions(pol, nearest))
+        pol.embodiment_input = "raw"
+        assert not np.allclose(actions(pol, outside), actions(pol, nearest))
+        raw = _copy(path, tmp_path / f"{model}-raw")
+        cfg = json.loads((raw / "config.json").read_text())
+        (raw / "config.json").write_text(json.dumps({**cfg, "embodiment_input": "raw"}))
+        assert load_policy(raw).embodiment_input == "raw"
+        (raw / "config.json").write_text(json.dumps({**cfg, "embodiment_input": "nearest"}))
+        with pytest.raises(PolicyError, match="embodiment_input"):
+            load_policy(raw)
+
+
+def test_bundle_exports_the_onnx_step_of_a_mid_run_checkpoint(trained, tmp_path):
+    from eat_deploy.learning.bundle import bundle
+    from eat_deploy.policy.sequence import _sha256
+
+    path = trained["eat"][0]
+    assert not (path / "model.onnx").exists()  # TINY runs export no ONNX
+    dst = bundle(path, "eat-test", root=tmp_path)
+    cfg = json.loads((dst / "config.json").read_text())
+    assert cfg["onnx_sha256"] == _sha256(dst / "model.onnx")
+    assert load_policy(dst).config["model_sha256"] == json.loads((path / "config.json").read_text())["model_sha256"]
+
+
 def test_resume_continues(dataset, tmp_path):
     cfg = TrainConfig(model="eat", steps=20, save_every=10, seed=3, **TINY)
     train(cfg, dataset, tmp_path / "r", progress=False, log=lambda m: None)

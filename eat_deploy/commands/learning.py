@@ -102,6 +102,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         seconds: float = typer.Option(20.0, help="episode length (1000 steps at 50 Hz)"),
         seed: int = typer.Option(0),
         threads: int = typer.Option(2, help="physics and torch threads"),
+        embodiment_input: str = typer.Option(None, help="clamp | raw: how e-conditioned policies see e outside "
+                                             "their trained range (default: what each checkpoint says, clamp)"),
         as_json: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
         out: Path = typer.Option(None, "--out", help="folder for eval.json and heatmap.png"),
     ) -> None:
@@ -110,7 +112,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         _threads(threads)
         res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
-                       nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr))
+                       nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr),
+                       embodiment_input=embodiment_input)
         if out is not None:
             res["outputs"] = write_outputs(res, out)
         if as_json:

@@ -268,7 +268,9 @@ class Controller:
             return
         if self.config.allow_extrapolation:
             self.extrapolating = True
-            self._log(f"warning: {problem.split(' (pass')[0]}; running anyway (--allow-extrapolation)")
+            clamped = getattr(self.policy, "embodiment_input", "") == "clamp"
+            seen = "the policy sees the nearest trained shape" if clamped else "the policy sees it as it is"
+            self._log(f"warning: {problem.split(' (pass')[0]}; running anyway (--allow-extrapolation), {seen}")
             return
         self._refuse(problem)
 

@@ -2,10 +2,13 @@
 
 ``python -m eat_deploy.learning.bundle RUN_DIR NAME``: copies ``config.json``,
 ``model.safetensors`` and ``model.onnx`` (if present), after checking that the run loads as a policy.
+A banded sequence model without ``model.onnx`` (a mid-run checkpoint) gets it exported here, so the
+bundled policy never has to export at start-up.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -13,20 +16,33 @@ from pathlib import Path
 FILES = ("config.json", "model.safetensors", "model.onnx")
 
 
-def bundle(run: Path, name: str) -> Path:
+def bundle(run: Path, name: str, root: Path | None = None) -> Path:
+    """Copy ``run`` to ``root/name`` (default: the package's bundled policies) and check it loads."""
     from eat_deploy.policy.base import BUNDLED_DIR, load_policy
 
     run = Path(run)
     load_policy(run)  # refuse anything that does not load
-    dst = BUNDLED_DIR / name
+    dst = Path(root or BUNDLED_DIR) / name
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)
     for f in FILES:
         if (run / f).is_file():
             shutil.copy2(run / f, dst / f)
-    load_policy(name)
+    _export_onnx_if_missing(dst)
+    load_policy(dst)
     return dst
+
+
+def _export_onnx_if_missing(dst: Path) -> None:
+    from eat_deploy.policy.sequence import _sha256, export_step_onnx, load_model
+
+    cfg = json.loads((dst / "config.json").read_text())
+    if cfg["kind"] == "eabc" or cfg.get("architecture", {}).get("mode") != "banded" or (dst / "model.onnx").is_file():
+        return
+    export_step_onnx(load_model(dst, cfg), dst / "model.onnx")
+    cfg["onnx_sha256"] = _sha256(dst / "model.onnx")
+    (dst / "config.json").write_text(json.dumps(cfg, indent=1) + "\n")
 
 
 if __name__ == "__main__":

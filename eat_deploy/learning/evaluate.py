@@ -73,8 +73,13 @@ def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: i
 
 
 def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, agents: int = 4, noisy: bool = False,
-             seconds: float = 20.0, seed: int = 0, nthread: int = 2, progress: bool = False, log=None) -> dict:
-    """Evaluate each policy (bundled name or checkpoint path) on every cell of ``grid``."""
+             seconds: float = 20.0, seed: int = 0, nthread: int = 2, progress: bool = False, log=None,
+             embodiment_input: str | None = None) -> dict:
+    """Evaluate each policy (bundled name or checkpoint path) on every cell of ``grid``.
+
+    ``embodiment_input``: ``clamp`` or ``raw`` for every e-conditioned policy instead of what its
+    checkpoint says (the clamping ablation).
+    """
     from eat_deploy.errors import UserError
     from eat_deploy.policy.base import load_policy
     from sim_twin.embodiment import parse_grid
@@ -86,6 +91,14 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
     shapes = parse_grid(grid)
     taken: set[str] = set()
     loaded = [(policy_label(p, taken), load_policy(p)) for p in policies]  # fail fast on a bad name
+    if embodiment_input is not None:
+        from eat_deploy.policy.sequence import EMBODIMENT_INPUTS
+
+        if embodiment_input not in EMBODIMENT_INPUTS:
+            raise UserError(f"--embodiment-input must be one of {EMBODIMENT_INPUTS}, got {embodiment_input!r}")
+        for _, pol in loaded:
+            if hasattr(pol, "embodiment_input"):
+                pol.embodiment_input = embodiment_input
     res: dict = {"grid": grid, "shapes": [e.to_list() for e in shapes], "trials": trials, "agents": agents,
                  "noisy": noisy, "seconds": seconds, "seed": seed, "policies": {}}
     prog = task = None
@@ -109,7 +122,8 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
             wall = time.time() - t0
             res["policies"][label] = summarize(runs, shapes, agents)
             res["policies"][label].update(spec=policies[[lb for lb, _ in loaded].index(label)],
-                                          kind=pol.config.get("kind"), wall_s=round(wall, 1))
+                                          kind=pol.config.get("kind"), wall_s=round(wall, 1),
+                                          embodiment_input=_e_input(pol))
             if log:
                 p = res["policies"][label]
                 log(f"{label}: {p['mean']:.2f} ± {p['std']:.2f}, {p['cells_above_10']}/{len(shapes)} cells > 10, "
@@ -119,6 +133,12 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
             prog.stop()
     mark_best(res)
     return res
+
+
+def _e_input(pol) -> str | None:
+    """How the policy saw e: ``clamp``/``raw``, or None when it has no trained range or ignores e."""
+    has_range = hasattr(pol, "embodiment_range") and pol.embodiment_range() is not None
+    return getattr(pol, "embodiment_input", None) if has_range else None
 
 
 def summarize(runs: list[dict], shapes, agents: int) -> dict:

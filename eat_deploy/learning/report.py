@@ -26,8 +26,13 @@ METHODS = [
     ("eat-ld", "EAT trained on LD (8 shapes)", "ablation"),
     ("eat-ld5k", "EAT trained on LD-5k (8 shapes, 5x data)", "ablation"),
     ("eat-ld10k", "EAT trained on LD-10k (8 shapes, 10x data)", "ablation"),
-    ("eat-jitter", "EAT fine-tuned with embodiment jitter (σ 1.5 cm), not in the paper", "ablation"),
+    ("eat-no-jitter", "EAT without embodiment jitter (the paper's recipe)", "ablation"),
+    ("eat-raw-e", "EAT with e not clamped to the trained range (extrapolates)", "ablation"),
+    ("eabc-clamped-e", "EABC with e clamped to the trained range", "ablation"),
+    ("eabc-jitter", "EABC trained with embodiment jitter (σ 3 / 2 / 2 cm), not in the paper", "ablation"),
 ]
+#: rows that evaluate another method's weights with e presented the other way: name -> (method, embodiment_input)
+VARIANTS = {"eat-raw-e": ("eat", "raw"), "eabc-clamped-e": ("eabc", "clamp")}
 CONDITIONS = ("clean", "noisy")
 #: methods whose evaluation is too costly for the full protocol on 2 cores: at most this many trials
 #: (windowed H=20 re-encodes 60 tokens per robot and step: ~20x the banded step's cost)
@@ -37,11 +42,24 @@ MAX_TRIALS = {"eat-windowed": 1}
 def find(name: str, runs: Path) -> str | None:
     from eat_deploy.policy.base import BUNDLED_DIR
 
+    if name in VARIANTS:
+        return find(VARIANTS[name][0], runs)
     if (runs / name / "config.json").is_file() and (runs / name / "model.safetensors").is_file():
         return str(runs / name)
     if (BUNDLED_DIR / name / "config.json").is_file():
         return name
     return None
+
+
+def _e_input(name: str, spec: str) -> str | None:
+    """How the row's policy sees e (``clamp``/``raw``), None when it has no trained range or ignores e."""
+    from eat_deploy.policy.base import resolve
+    from eat_deploy.policy.sequence import embodiment_input
+
+    cfg = json.loads((resolve(spec) / "config.json").read_text())
+    if cfg.get("embodiment_range") is None or cfg.get("kind") == "transformer":
+        return None
+    return VARIANTS[name][1] if name in VARIANTS else embodiment_input(cfg, name)
 
 
 def _model_sha(spec: str) -> str | None:
@@ -96,6 +114,7 @@ def report(runs: Path, out: Path, *, grid: str = "paper80", trials: int = 3, age
     fig_dir = out.parent / "figures"
     found = {name: find(name, runs) for name, _, _ in METHODS}
     sha = {name: _model_sha(spec) for name, spec in found.items() if spec}
+    e_in = {name: _e_input(name, spec) for name, spec in found.items() if spec}
     # evaluate runs before the bundled copies of them, so a bundled copy reuses its run's result
     order = sorted(METHODS, key=lambda m: found[m[0]] is not None and not Path(found[m[0]]).is_absolute()
                    and "/" not in found[m[0]])
@@ -111,6 +130,7 @@ def report(runs: Path, out: Path, *, grid: str = "paper80", trials: int = 3, age
             fresh = force and (not only or name in only)
             key = (grid, n_trials, agents, seconds)
             twin = next((o for o, r in results[cond].items() if sha.get(o) == sha[name] and sha[name]
+                         and e_in[o] == e_in[name]
                          and (r["grid"], r["trials"], r["agents"], r["seconds"]) == key), None)
             if twin is not None and not fresh:
                 results[cond][name] = {**results[cond][twin], "spec": spec, "same_as": twin}
@@ -119,14 +139,14 @@ def report(runs: Path, out: Path, *, grid: str = "paper80", trials: int = 3, age
             if f.is_file() and not fresh:
                 r = json.loads(f.read_text())
                 if (r.get("grid"), r.get("trials"), r.get("agents"), r.get("seconds"), r.get("spec")) == (
-                        *key, spec) and r.get("sha") == sha[name]:
+                        *key, spec) and r.get("sha") == sha[name] and r["policy"].get("embodiment_input") == e_in[name]:
                     results[cond][name] = r
                     continue
             if only and name not in only:
                 continue
             log(f"[{cond}] evaluating {name} ({spec}) on {grid}: {n_trials} trial(s) x {agents} agents")
             r = evaluate([spec], grid, trials=n_trials, agents=agents, noisy=cond == "noisy", seconds=seconds,
-                         nthread=nthread, log=log)
+                         nthread=nthread, log=log, embodiment_input=VARIANTS.get(name, (None, None))[1])
             p = next(iter(r["policies"].values()))
             rec = {"grid": grid, "trials": n_trials, "agents": agents, "seconds": seconds, "spec": spec,
                    "sha": sha[name], "shapes": r["shapes"], "policy": p}
@@ -254,6 +274,10 @@ def write_markdown(out: Path, runs: Path, found: dict, results: dict, combined: 
             continue
         cfg = json.loads((resolve(spec) / "config.json").read_text())
         t = cfg.get("training", {})
+        if name in VARIANTS:
+            lines.append(f"| `{name}` | `{spec}` | the weights of `{VARIANTS[name][0]}`, evaluated with "
+                         f"`--embodiment-input {VARIANTS[name][1]}` | | | | |")
+            continue
         if cfg.get("kind") == "expert-mlp":
             lines.append(f"| `{name}` | `{spec}` | PPO expert on the stock shape (experts pipeline, see "
                          "docs/experts.md) | | | | |")
@@ -267,6 +291,7 @@ def write_markdown(out: Path, runs: Path, found: dict, results: dict, combined: 
             r = results[cond].get(name)
             if r:
                 noisy = " --noisy" if cond == "noisy" else ""
+                noisy += f" --embodiment-input {VARIANTS[name][1]}" if name in VARIANTS else ""
                 same = f" (same weights as `{r['same_as']}`, not re-run)" if r.get("same_as") else ""
                 lines.append(f"- `eat-deploy eval --policy {r['spec']} --grid {shlex.quote(grid)} --trials "
                              f"{r['trials']} --agents {agents}{noisy} --json`: {r['policy']['wall_s']} s{same}")

@@ -83,6 +83,7 @@ def save_checkpoint(out_dir: Path, kind: str, model, arch: dict, *, norm: dict, 
         "embodiment_range": None if emb_range is None else [list(map(float, emb_range[0])),
                                                             list(map(float, emb_range[1]))],
         "embodiment_order": ["torso", "front_tibia", "hind_tibia"],
+        "embodiment_input": "clamp",
         "training": training,
         "model_sha256": _sha256(out_dir / "model.safetensors"),
     }
@@ -257,6 +258,17 @@ class RollingStep:
 # --------------------------------------------------------------------------------------------
 # policies
 # --------------------------------------------------------------------------------------------
+EMBODIMENT_INPUTS = ("clamp", "raw")
+
+
+def embodiment_input(config: dict, name: str = "policy") -> str:
+    """How a checkpoint presents e to its network: ``clamp`` (default) to the trained range, or ``raw``."""
+    mode = config.get("embodiment_input", "clamp")
+    if mode not in EMBODIMENT_INPUTS:
+        raise PolicyError(f"{name}: config.json embodiment_input must be one of {EMBODIMENT_INPUTS}, got {mode!r}")
+    return mode
+
+
 class _Base:
     def __init__(self, model, config: dict, name: str, path: Path | None = None) -> None:
         self.model = model
@@ -265,6 +277,7 @@ class _Base:
         self.path = path
         self.kind = config["kind"]
         self.uses_embodiment = self.kind != "transformer"
+        self.embodiment_input = embodiment_input(config, name)
         self._e = None
 
     def embodiment_range(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -274,9 +287,18 @@ class _Base:
         return np.asarray(r[0], dtype=np.float32), np.asarray(r[1], dtype=np.float32)
 
     def _set_embodiments(self, embodiments: list[Embodiment]) -> int:
+        """Store e per robot, clamped to the trained range unless the checkpoint says ``raw``.
+
+        Clamping: a body outside the range is presented as the nearest trained one, so the network
+        never sees an e it was not trained on (docs/results-notes.md measures both ways).
+        """
         if not embodiments:
             raise PolicyError(f"{self.name}: reset needs at least one embodiment")
-        self._e = np.stack([e.as_array() for e in embodiments]).astype(np.float32)
+        e = np.stack([e.as_array() for e in embodiments]).astype(np.float32)
+        rng = self.embodiment_range()
+        if rng is not None and self.embodiment_input == "clamp":
+            e = np.clip(e, rng[0], rng[1])
+        self._e = e
         return len(embodiments)
 
     def _check_obs(self, obs: np.ndarray) -> np.ndarray:

@@ -102,13 +102,29 @@ def decode_with_sheet(channel: str, data: bytes) -> tuple:
     return struct.unpack(f">{(len(data) - 8) // 4}f", data[8:])
 
 
+def _wait_until_logging(url: str, log, timeout: float = 20.0) -> None:
+    """Publish probes until lcm-logger has written one: a fixed sleep lost the twin's first second
+    of traffic once, when a loaded machine started the logger late (the twin needs ~0.3 s wall)."""
+    lc = lcm.LCM(url)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        lc.publish("eat_test_probe", b"probe")
+        time.sleep(0.05)
+        if log.exists() and log.stat().st_size > 0:
+            return
+    raise AssertionError(f"lcm-logger wrote nothing to {log} within {timeout} s")
+
+
 def test_acceptance_command_publishes_state_an_independent_listener_decodes(netns_url, tmp_path):
     """The issue's acceptance command, with the real lcm-logger as the independent listener."""
     log = tmp_path / "twin.lcmlog"
     # lcm-logger is a wrapper around a native binary: give it its own process group and stop the
     # whole group with SIGINT so the log is finished and nothing is left running
-    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(log)], start_new_session=True)
-    time.sleep(0.5)
+    # a 4 MB socket buffer (the namespace's rmem_max): the free-running twin publishes in bursts
+    # that overflow the default one when the cores are busy (seen once under a training job)
+    url = f"{netns_url}&recv_buf_size=4194304"
+    logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", url, str(log)], start_new_session=True)
+    _wait_until_logging(netns_url, log)
     try:
         out = subprocess.run(
             ["eat-deploy", "twin", "--embodiment", "0.30,0.195,0.195", "--free-run", "--seconds", "3",
@@ -125,5 +141,5 @@ def test_acceptance_command_publishes_state_an_independent_listener_decodes(netn
             assert np.all(np.isfinite(fields))
             counts[event.channel] = counts.get(event.channel, 0) + 1
     # 3 simulated seconds at the robot's rates (the logger may miss a few at start-up)
-    assert counts["leg_control_data"] >= 1400 and counts["state_estimator"] >= 1400
-    assert counts["microstrain"] >= 2800 and counts["leg_control_command"] >= 1400
+    assert counts["leg_control_data"] >= 1400 and counts["state_estimator"] >= 1400, counts
+    assert counts["microstrain"] >= 2800 and counts["leg_control_command"] >= 1400, counts

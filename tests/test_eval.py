@@ -57,7 +57,22 @@ def test_report_writes_results_page(runs, tmp_path):
     assert {"eat", "eabc"} <= set(res["methods"])
     text = out.read_text()
     assert "| EAT (`eat`) |" in text and "eat-deploy train --model eat" in text
+    # the other-mode rows evaluate the same weights with e presented the other way
+    assert res["results"]["clean"]["eat-raw-e"]["policy"]["embodiment_input"] == "raw"
+    assert res["results"]["clean"]["eat"]["policy"]["embodiment_input"] == "clamp"
+    assert "--embodiment-input raw" in text
     assert (out.parent / "figures" / "results_clean.png").is_file()
     # cached evaluations are reused
     res2 = report(runs, out, grid="0.3,0.2,0.2", trials=1, agents=1, seconds=0.4, nthread=1, log=lambda m: None)
     assert res2["results"]["clean"]["eat"] == res["results"]["clean"]["eat"]
+
+
+def test_eval_embodiment_input_override_and_bad_value(runs):
+    from eat_deploy.errors import UserError
+    from eat_deploy.learning.evaluate import evaluate
+
+    kw = dict(trials=1, agents=1, seconds=0.2, nthread=1)
+    res = evaluate([str(runs / "eabc")], "0.3,0.15,0.2", embodiment_input="raw", **kw)
+    assert next(iter(res["policies"].values()))["embodiment_input"] == "raw"
+    with pytest.raises(UserError, match="embodiment-input"):
+        evaluate([str(runs / "eabc")], "0.3,0.15,0.2", embodiment_input="nearest", **kw)

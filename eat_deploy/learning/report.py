@@ -75,6 +75,8 @@ def train_command(cfg_json: dict) -> str:
     c = t.get("config", {})
     if not c:
         return "(no training record)"
+    if t.get("lineage"):  # a run resumed in stages with different settings: every stage's command
+        return "; then ".join(f"{s['command']} (steps {s['steps'][0]}-{s['steps'][1]})" for s in t["lineage"])
     parts = [f"eat-deploy train --model {c['model']} --data {shlex.quote(str(t.get('data')))}"]
     if c["model"] != "eabc":
         parts.append(f"--horizon {c['horizon']} --mode {c['mode']} --width {c['d_model']} --layers {c['n_layer']} "
@@ -241,16 +243,22 @@ def write_markdown(out: Path, runs: Path, found: dict, results: dict, combined: 
                          + (f"; does **not** beat {', '.join(lost)}" if lost else "") + ".")
         lines.append(f"- EAT return > 10 in {eat_c['cells_above_10']} / {n_cells} cells (target >= 70 of 80)"
                      + (" — met." if eat_c["cells_above_10"] >= 70 else " — **not met**."))
-        bc = combined.get("clean", {}).get("policies", {}).get("eat", {}).get("best_cells")
-        if bc is not None:
-            lines.append(f"- EAT best in {bc} / {n_cells} cells among the four methods (clean)"
-                         + (" — most." if bc > n_cells / 2 else " — **not most**."))
+        for cond in CONDITIONS:
+            best = {n: p.get("best_cells", 0) for n, p in combined.get(cond, {}).get("policies", {}).items()}
+            if "eat" not in best:
+                continue
+            rival = max((n for n in best if n != "eat"), key=best.get, default=None)
+            verdict = ("a majority" if best["eat"] > n_cells / 2 else
+                       "the most of any method, not a majority" if rival is None or best["eat"] > best[rival] else
+                       f"**not the most** ({rival}: {best[rival]})")
+            lines.append(f"- {cond}: EAT best in {best['eat']} / {n_cells} cells among the four methods: {verdict}.")
         for ab in ("eat-h1", "eat-ld", "eat-ld5k", "eat-ld10k"):
-            pa = results["clean"].get(ab, {}).get("policy")
+            pa, pn = (results[c].get(ab, {}).get("policy") for c in CONDITIONS)
             if pa:
-                lines.append(f"- {ab}: {pa['mean']:.2f} vs EAT {eat_c['mean']:.2f} (clean): "
-                             + ("below full EAT, as in the paper." if pa["mean"] < eat_c["mean"]
-                                else "**not** below full EAT."))
+                below = pa["mean"] < eat_c["mean"] and (pn is None or eat_n is None or pn["mean"] < eat_n["mean"])
+                noisy = f", noisy {pn['mean']:.2f} vs {eat_n['mean']:.2f}" if pn and eat_n else ""
+                lines.append(f"- {ab}: {pa['mean']:.2f} vs EAT {eat_c['mean']:.2f} (clean){noisy}: "
+                             + ("below full EAT, as in the paper." if below else "**not** below full EAT."))
     else:
         lines.append("- EAT was not available: no target can be checked.")
     lines += ["", "## Heatmaps", "",

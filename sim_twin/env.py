@@ -15,7 +15,8 @@ Contacts are read kinematically (flat ground at z = 0): a foot is in contact whe
 centre is within ``contact_margin`` of the ground, the trunk touches when the lowest corner
 of its box does.  Feet and trunk come from qpos by the robot's leg kinematics, not from
 MuJoCo's derived fields: the batch then binds only state rows and runs non-persistent (one
-MjData per thread), which halves the cost of its step at 256 envs (docs/performance.md).
+MjData per thread): 1.5x the policy steps per second at 256 envs on 2 idle threads, 2x on one
+thread beside another job, bit-identical results (docs/performance.md).
 This avoids walking MuJoCo's contact list in Python and is exact enough on the flat task
 (the only terrain this environment supports).
 """
@@ -203,8 +204,8 @@ class LeggedEnv:
         self.obs_dim = OBS_DIM + (3 if cfg.observe_command else 0)
         self.max_episode_length = cfg.max_episode_length
         self._build_models()
-        # not persistent: one MjData per thread, not per env, keeps the step in cache (2x faster
-        # at 256 envs, bit-identical); nothing derived is bound, the env reads only state rows
+        # not persistent: one MjData per thread, not per env, keeps the step in cache (see the
+        # module docstring); nothing derived is bound, the env reads only state rows
         self.batch = mujoco.batch.Batch(self.models[0], nsim=n, nthread=cfg.nthread, persistent=False)
         self._expand_per_env_fields()
         self.qpos = self.batch.bind("qpos")

@@ -49,8 +49,8 @@ class TrainConfig:
     min_lr_frac: float = 0.1
     grad_clip: float = 0.25
     #: embodiment jitter [m]: Gaussian noise added to e per training window (0: off, the paper), so that
-    #: nearby bodies must mean nearby actions (an experiment for EAT's weakness between training shapes);
-    #: one sigma for all of e, or three (torso, front tibia, hind tibia)
+    #: nearby bodies must mean nearby actions (EAT otherwise interpolates poorly between training shapes;
+    #: the bundled EAT used it, docs/model-card.md); one sigma for all of e, or three (torso, front, hind)
     emb_noise: float | list = 0.0
     seed: int = 0
     shapes: str = ""  # keep only these shapes of the dataset (grid name or 'T,F,H;...')

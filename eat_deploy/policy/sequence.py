@@ -7,7 +7,8 @@ Kinds (``config.json["kind"]``):
 ``eabc``         embodiment-aware behaviour cloning (MLP on [s, e]), :class:`EABCPolicy`
 
 A checkpoint is a folder with ``config.json`` (kind, architecture, observation layout and
-version, normalisation, embodiment range trained on, training record) and ``model.safetensors``
+version, normalisation, embodiment range trained on and whether e outside it is clamped to it
+(``embodiment_input``: ``clamp``, the default, or ``raw``), training record) and ``model.safetensors``
 (the parameters only).  Loading reads safetensors and JSON only: no pickled code ever runs, and
 any missing, extra, misshapen or non-finite tensor is a :class:`PolicyError`.  A banded EAT may
 also carry ``model.onnx`` (the exported one-step update, used for one robot on one thread); it is

@@ -30,7 +30,14 @@ METHODS = [
     ("eat-raw-e", "EAT with e not clamped to the trained range (extrapolates)", "ablation"),
     ("eabc-clamped-e", "EABC with e clamped to the trained range", "ablation"),
     ("eabc-jitter", "EABC trained with embodiment jitter (σ 3 / 2 / 2 cm), not in the paper", "ablation"),
+    ("study-full", "Same-recipe study: EAT, 12 min with jitter", "ablation"),
+    ("study-h1", "Same-recipe study: H = 1, 12 min with jitter", "ablation"),
+    ("study-ld5k", "Same-recipe study: LD-5k, 12 min with jitter", "ablation"),
 ]
+#: (ablation, reference) pairs the targets compare: the paper's ablations against the bundled EAT, and the
+#: same-recipe study's against its own full-data run
+ABLATION_PAIRS = [("eat-h1", "eat"), ("eat-ld", "eat"), ("eat-ld5k", "eat"), ("eat-ld10k", "eat"),
+                  ("study-h1", "study-full"), ("study-ld5k", "study-full")]
 #: rows that evaluate another method's weights with e presented the other way: name -> (method, embodiment_input)
 VARIANTS = {"eat-raw-e": ("eat", "raw"), "eabc-clamped-e": ("eabc", "clamp")}
 CONDITIONS = ("clean", "noisy")
@@ -252,13 +259,14 @@ def write_markdown(out: Path, runs: Path, found: dict, results: dict, combined: 
                        "the most of any method, not a majority" if rival is None or best["eat"] > best[rival] else
                        f"**not the most** ({rival}: {best[rival]})")
             lines.append(f"- {cond}: EAT best in {best['eat']} / {n_cells} cells among the four methods: {verdict}.")
-        for ab in ("eat-h1", "eat-ld", "eat-ld5k", "eat-ld10k"):
+        for ab, ref in ABLATION_PAIRS:
             pa, pn = (results[c].get(ab, {}).get("policy") for c in CONDITIONS)
-            if pa:
-                below = pa["mean"] < eat_c["mean"] and (pn is None or eat_n is None or pn["mean"] < eat_n["mean"])
-                noisy = f", noisy {pn['mean']:.2f} vs {eat_n['mean']:.2f}" if pn and eat_n else ""
-                lines.append(f"- {ab}: {pa['mean']:.2f} vs EAT {eat_c['mean']:.2f} (clean){noisy}: "
-                             + ("below full EAT, as in the paper." if below else "**not** below full EAT."))
+            ra, rn = (results[c].get(ref, {}).get("policy") for c in CONDITIONS)
+            if pa and ra:
+                below = pa["mean"] < ra["mean"] and (pn is None or rn is None or pn["mean"] < rn["mean"])
+                noisy = f", noisy {pn['mean']:.2f} vs {rn['mean']:.2f}" if pn and rn else ""
+                lines.append(f"- {ab}: {pa['mean']:.2f} vs {ref} {ra['mean']:.2f} (clean){noisy}: "
+                             + (f"below {ref}, as in the paper." if below else f"**not** below {ref}."))
     else:
         lines.append("- EAT was not available: no target can be checked.")
     lines += ["", "## Heatmaps", "",

@@ -346,9 +346,10 @@ def stop_group(p: subprocess.Popen) -> None:
         pass
 
 
-@pytest.mark.netns
-def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir):
-    logger_log, run_log_path, twin_log = tmp_path / "logger.lcmlog", tmp_path / "run.lcmlog", tmp_path / "twin.lcmlog"
+def _logged_session(netns_url: str, root: Path, policy_dir: Path) -> tuple:
+    """lcm-logger, a realtime twin and a 2 s ``run --log`` over udpm; returns the run and the three logs."""
+    root.mkdir(parents=True, exist_ok=True)
+    logger_log, run_log_path, twin_log = root / "logger.lcmlog", root / "run.lcmlog", root / "twin.lcmlog"
     # own sessions: the lcm-logger console script is a wrapper around the native binary, and SIGINT to the
     # whole group makes the binary flush and close its log (a plain terminate() leaves it running)
     logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(logger_log)], start_new_session=True)
@@ -361,11 +362,21 @@ def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir)
                               "--embodiment", "0.30,0.195,0.195", "--yes", "--seconds", "2", "--quiet", "--json",
                               "--rt-priority", "20", "--log", str(run_log_path), "--lcm-url", netns_url],
                              capture_output=True, text=True, timeout=120)
-        assert run.returncode == 0, run.stderr
         time.sleep(0.3)
     finally:
         for p in (twin, logger):
             stop_group(p)
+    return run, logger_log, run_log_path, twin_log
+
+
+@pytest.mark.netns
+def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir):
+    run, logger_log, run_log_path, twin_log = _logged_session(netns_url, tmp_path / "a", policy_dir)
+    if run.returncode == 4 and "stale state" in run.stderr:
+        # the safety layer did its job on a VM stall of the realtime twin (seen once: 57 ms > 50 ms); this
+        # test is about logging and replay, so one fresh session more, and a second stall still fails it
+        run, logger_log, run_log_path, twin_log = _logged_session(netns_url, tmp_path / "b", policy_dir)
+    assert run.returncode == 0, run.stderr
     # the acceptance check: a fresh `run --log` log, re-run policy, difference <= 1e-4
     r = cli("replay", str(run_log_path), "--check-policy", "--policy", str(policy_dir), "--json")
     assert r.exit_code == 0, r.output

@@ -149,16 +149,21 @@ def _product(torsos: Iterable[float], tibias: Iterable[float]) -> list[Embodimen
     return [Embodiment(t, f, h) for t, f, h in itertools.product(torsos, tibias, tibias)]
 
 
-#: named grids of the paper
+#: held-out shapes for choosing checkpoints, on neither paper grid: torso between the training rows x
+#: four tibia pairs (both short, short front, short hind, between the training columns)
+_VAL_TIBIAS = ((0.175, 0.175), (0.16, 0.24), (0.28, 0.16), (0.225, 0.275))
+
+#: named grids: the paper's, and ``val16`` (checkpoint selection, never for reported scores)
 GRIDS = {
     "paper27": lambda: _product((0.2, 0.3, 0.4), (0.2, 0.25, 0.3)),
     "paper80": lambda: _product((0.2, 0.25, 0.3, 0.35, 0.4), (0.15, 0.2, 0.25, 0.3)),
     "ld8": lambda: _product((0.2, 0.4), (0.2, 0.3)),
+    "val16": lambda: [Embodiment(t, f, h) for t in (0.225, 0.275, 0.325, 0.375) for f, h in _VAL_TIBIAS],
 }
 
 
 def parse_grid(spec: str) -> list[Embodiment]:
-    """A named grid (``paper27``, ``paper80``, ``ld8``) or shapes ``"T,F,H;T,F,H"``."""
+    """A named grid (``paper27``, ``paper80``, ``ld8``, ``val16``) or shapes ``"T,F,H;T,F,H"``."""
     if spec in GRIDS:
         return GRIDS[spec]()
     shapes = [s for s in spec.replace(" ", "").split(";") if s]

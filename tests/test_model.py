@@ -120,6 +120,8 @@ def test_paper_grids_are_valid_and_sized():
     assert len(parse_grid("paper80")) == 80
     assert len(parse_grid("ld8")) == 8
     assert parse_grid("0.3,0.2,0.2;0.25,0.15,0.3") == [Embodiment(0.3, 0.2, 0.2), Embodiment(0.25, 0.15, 0.3)]
+    val = parse_grid("val16")
+    assert len(set(val)) == 16 and not set(val) & (set(parse_grid("paper27")) | set(parse_grid("paper80")))
 
 
 def test_step_terrain_drops_at_the_given_distance():

@@ -95,7 +95,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @app.command("eval")
     def eval_cmd(
         policy: list[str] = typer.Option(..., "--policy", help="bundled name or checkpoint path (repeatable)"),
-        grid: str = typer.Option("paper80", help="paper80 | paper27 | ld8 | 'T,F,H;T,F,H'"),
+        grid: str = typer.Option("paper80", help="paper80 | paper27 | ld8 | val16 | 'T,F,H;T,F,H'"),
         trials: int = typer.Option(3),
         agents: int = typer.Option(4, help="robots per cell and trial"),
         noisy: bool = typer.Option(False, help="double the friction / mass / push randomisation"),

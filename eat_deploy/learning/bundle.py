@@ -35,13 +35,12 @@ def bundle(run: Path, name: str, root: Path | None = None) -> Path:
 
 
 def _export_onnx_if_missing(dst: Path) -> None:
-    from eat_deploy.policy.sequence import _sha256, export_step_onnx, load_model
+    from eat_deploy.policy.sequence import has_onnx_step, load_model, write_onnx_step
 
     cfg = json.loads((dst / "config.json").read_text())
-    if cfg["kind"] == "eabc" or cfg.get("architecture", {}).get("mode") != "banded" or (dst / "model.onnx").is_file():
+    if (dst / "model.onnx").is_file() or not has_onnx_step(cfg["kind"], cfg.get("architecture", {})):
         return
-    export_step_onnx(load_model(dst, cfg), dst / "model.onnx")
-    cfg["onnx_sha256"] = _sha256(dst / "model.onnx")
+    write_onnx_step(load_model(dst, cfg), dst, cfg)
     (dst / "config.json").write_text(json.dumps(cfg, indent=1) + "\n")
 
 

@@ -123,7 +123,7 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
             res["policies"][label] = summarize(runs, shapes, agents)
             res["policies"][label].update(spec=policies[[lb for lb, _ in loaded].index(label)],
                                           kind=pol.config.get("kind"), wall_s=round(wall, 1),
-                                          embodiment_input=_e_input(pol))
+                                          embodiment_input=embodiment_input_of(pol))
             if log:
                 p = res["policies"][label]
                 log(f"{label}: {p['mean']:.2f} ± {p['std']:.2f}, {p['cells_above_10']}/{len(shapes)} cells > 10, "
@@ -135,10 +135,12 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
     return res
 
 
-def _e_input(pol) -> str | None:
-    """How the policy saw e: ``clamp``/``raw``, or None when it has no trained range or ignores e."""
-    has_range = hasattr(pol, "embodiment_range") and pol.embodiment_range() is not None
-    return getattr(pol, "embodiment_input", None) if has_range else None
+def embodiment_input_of(pol, override: str | None = None) -> str | None:
+    """How the policy sees e: ``clamp``/``raw`` (``override`` if given, else its own), or None when it has
+    no trained range or ignores e."""
+    if pol.embodiment_range() is None:
+        return None
+    return override or getattr(pol, "embodiment_input", None)
 
 
 def summarize(runs: list[dict], shapes, agents: int) -> dict:

@@ -60,13 +60,10 @@ def find(name: str, runs: Path) -> str | None:
 
 def _e_input(name: str, spec: str) -> str | None:
     """How the row's policy sees e (``clamp``/``raw``), None when it has no trained range or ignores e."""
-    from eat_deploy.policy.base import resolve
-    from eat_deploy.policy.sequence import embodiment_input
+    from eat_deploy.learning.evaluate import embodiment_input_of
+    from eat_deploy.policy.base import load_policy
 
-    cfg = json.loads((resolve(spec) / "config.json").read_text())
-    if cfg.get("embodiment_range") is None or cfg.get("kind") == "transformer":
-        return None
-    return VARIANTS[name][1] if name in VARIANTS else embodiment_input(cfg, name)
+    return embodiment_input_of(load_policy(spec), VARIANTS.get(name, (None, None))[1])
 
 
 def _model_sha(spec: str) -> str | None:

@@ -89,15 +89,25 @@ def save_checkpoint(out_dir: Path, kind: str, model, arch: dict, *, norm: dict, 
         "model_sha256": _sha256(out_dir / "model.safetensors"),
     }
     onnx_path = out_dir / "model.onnx"
-    if onnx and kind != "eabc" and arch.get("mode") == "banded":
-        export_step_onnx(model, onnx_path)
-        config["onnx_sha256"] = _sha256(onnx_path)
+    if onnx and has_onnx_step(kind, arch):
+        write_onnx_step(model, out_dir, config)
     elif onnx_path.exists():
         onnx_path.unlink()
     tmpc = out_dir / "config.json.tmp"
     tmpc.write_text(json.dumps(config, indent=1) + "\n")
     tmpc.replace(out_dir / "config.json")
     return out_dir
+
+
+def has_onnx_step(kind: str, arch: dict) -> bool:
+    """Only a banded sequence model has an exact one-step update to export."""
+    return kind != "eabc" and arch.get("mode") == "banded"
+
+
+def write_onnx_step(model, out_dir: Path, config: dict) -> None:
+    """Export ``out_dir/model.onnx`` and record its SHA-256 in ``config`` (the loader checks it)."""
+    export_step_onnx(model, out_dir / "model.onnx")
+    config["onnx_sha256"] = _sha256(out_dir / "model.onnx")
 
 
 def load_model(path: Path, config: dict):

@@ -42,7 +42,7 @@ from lcm_types.fast import (
     encode_microstrain_sample,
     encode_state_estimator,
 )
-from sim_twin import robot
+from sim_twin import lcm_io, robot
 from sim_twin.embodiment import Embodiment
 from sim_twin.terrain import Terrain
 from sim_twin.twin import JointCommand, Twin
@@ -278,8 +278,7 @@ class TwinServer:
 
     def _drain(self) -> None:
         """Dispatch every message waiting (LCM hands out one per call)."""
-        while self.lc.handle_timeout(0) > 0:
-            pass
+        lcm_io.drain(self.lc)
 
     def poll(self) -> None:
         """Take every message waiting, without blocking (paused or in-process use)."""
@@ -309,7 +308,7 @@ class TwinServer:
         last_report = t0_wall
         while not self.shutdown and (seconds is None or self.twin.time - t0_sim < seconds - 1e-9):
             if self.paused:
-                self.lc.handle_timeout(20)
+                lcm_io.handle_timeout(self.lc, 20)
                 self.poll()
                 if self.shutdown:
                     break
@@ -337,7 +336,7 @@ class TwinServer:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return  # no controller: keep simulating (the robot would hold its last command)
-            self.lc.handle_timeout(max(1, int(remaining * 1000)))
+            lcm_io.handle_timeout(self.lc, max(1, int(remaining * 1000)))
 
 
 def lcm_instance(url: str | None) -> lcm.LCM:

@@ -276,6 +276,7 @@ def _excite_live(console, cmds, log: Path, lcm_url: str | None) -> None:
     from eat_deploy.control import safety
     from eat_deploy.control.telemetry import LcmRecorder
     from lcm_types.fast import encode_leg_control_command
+    from sim_twin import lcm_io
 
     lc, url = open_lcm(lcm_url)
     zero = np.zeros(12)
@@ -291,14 +292,14 @@ def _excite_live(console, cmds, log: Path, lcm_url: str | None) -> None:
     try:
         for t, q, kp, kd in cmds:
             while (wait := t0 + t - time.monotonic()) > 0:
-                lc.handle_timeout(max(1, int(wait * 1000)))
+                lcm_io.handle_timeout(lc, max(1, int(wait * 1000)))
             send(q, kp, kd)
     finally:
         kp, kd = safety.damping_gains()
         end = time.monotonic() + 0.5
         while time.monotonic() < end:
             send(cmds[0][1], kp, kd)
-            lc.handle_timeout(20)
+            lcm_io.handle_timeout(lc, 20)
         rec.close()
     console.print(f"done; log {log}")
 

@@ -26,6 +26,7 @@ import lcm
 
 from eat_deploy.control.controller import Controller, ControllerConfig, run_realtime, set_realtime_priority
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
+from sim_twin import lcm_io
 from sim_twin.embodiment import STOCK, Embodiment
 
 TWIN_TICK_S = 0.002
@@ -52,8 +53,7 @@ class TwinThread(threading.Thread):
         t_next = time.monotonic()
         while not self.stop.is_set():
             self.server.advance(TWIN_TICK_S)
-            while self.lc.handle_timeout(0) > 0:  # forward everything published this tick
-                pass
+            lcm_io.drain(self.lc)  # forward everything published this tick
             self.ticks += 1
             t_next += TWIN_TICK_S
             delay = t_next - time.monotonic()

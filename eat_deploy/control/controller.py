@@ -49,7 +49,7 @@ from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_ST
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
 from eat_deploy.realtime import set_realtime_priority  # noqa: F401  (re-exported for run)
 from lcm_types.fast import encode_leg_control_command
-from sim_twin import robot
+from sim_twin import lcm_io, robot
 from sim_twin.embodiment import Embodiment
 from sim_twin.policy_io import FORWARD_COMMAND, OBS_DIM, action_to_q_des, build_observation, projected_gravity
 
@@ -851,8 +851,7 @@ class InProcessLoop:
     def step(self, advance_twin: bool = True) -> None:
         if advance_twin:
             self.server.advance(self.ctrl.config.period)
-        while self.ctrl.lc.handle_timeout(0) > 0:
-            pass
+        lcm_io.drain(self.ctrl.lc)
         self.ctrl.step(self.clock.next_tick())
         self.clock.advance()
 

@@ -46,6 +46,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         d_model: int = typer.Option(128, "--width", help="embedding width"),
         layers: int = typer.Option(3),
         heads: int = typer.Option(1),
+        mlp_ratio: int = typer.Option(4, help="MLP width of a block, in units of --width"),
+        init_from: str = typer.Option("", help="warm start: a trained checkpoint (name or path) of the same kind, "
+                                      "cut down to --layers / --mlp-ratio, then fine-tuned"),
         dropout: float = typer.Option(0.0),
         hidden: str = typer.Option("512,512,256", help="EABC hidden layers"),
         shapes: str = typer.Option("", help="train only on these shapes of the dataset (ld8, 'T,F,H;...')"),
@@ -75,15 +78,16 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             raise UserError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
         noise = _emb_noise(emb_noise)
         cfg = TrainConfig(model=model, horizon=horizon, mode=mode, context=context, d_model=d_model, n_layer=layers,
-                          n_head=heads, dropout=dropout, hidden=hid, batch_size=batch_size, steps=steps,
-                          minutes=minutes, lr=lr, warmup=warmup, seed=seed, shapes=shapes,
+                          n_head=heads, mlp_ratio=mlp_ratio, dropout=dropout, hidden=hid, batch_size=batch_size,
+                          steps=steps, minutes=minutes, lr=lr, warmup=warmup, seed=seed, shapes=shapes,
                           max_trajectories=max_trajectories, save_every=save_every, threads=threads,
-                          device=device, emb_noise=noise)
+                          device=device, emb_noise=noise, init_from=init_from)
         try:
             from eat_deploy.policy.gpt import GPTConfig
 
             if model != "eabc":
-                GPTConfig(horizon=horizon, mode=mode, d_model=d_model, n_layer=layers, n_head=heads)
+                GPTConfig(horizon=horizon, mode=mode, d_model=d_model, n_layer=layers, n_head=heads,
+                          mlp_ratio=mlp_ratio)
         except ValueError as exc:
             raise UserError(str(exc)) from None
         res = train(cfg, data, out, resume=resume, progress=sys.stderr.isatty(),

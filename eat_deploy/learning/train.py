@@ -38,6 +38,7 @@ class TrainConfig:
     d_model: int = 128
     n_layer: int = 3
     n_head: int = 1
+    mlp_ratio: int = 4  # MLP width of a block, in units of d_model
     dropout: float = 0.0
     hidden: list = field(default_factory=lambda: [512, 512, 256])  # EABC
     batch_size: int = 64  # windows (sequence models) or steps (EABC: x 32) per rank
@@ -61,6 +62,9 @@ class TrainConfig:
     threads: int = 0  # torch threads; 0: leave torch's default
     device: str = "auto"
     export_onnx: bool = True  # ship model.onnx (the exported rolling-cache step) with a final banded EAT
+    #: warm start: a trained checkpoint (name or path) of the same kind, cut down to this architecture
+    #: (fewer blocks, narrower MLP: eat_deploy.learning.shrink); its normalisation is kept
+    init_from: str = ""
 
     def context_len(self) -> int:
         if self.context:
@@ -155,7 +159,7 @@ def architecture(cfg: TrainConfig, obs_dim: int) -> dict:
                 "activation": "relu", "dropout": cfg.dropout}
     return {"type": "gpt", "obs_dim": obs_dim, "act_dim": ACT_DIM, "emb_dim": 3 if cfg.model == "eat" else 0,
             "horizon": cfg.horizon, "mode": cfg.mode, "d_model": cfg.d_model, "n_layer": cfg.n_layer,
-            "n_head": cfg.n_head, "dropout": cfg.dropout, "max_timestep": 1024, "mlp_ratio": 4}
+            "n_head": cfg.n_head, "dropout": cfg.dropout, "max_timestep": 1024, "mlp_ratio": cfg.mlp_ratio}
 
 
 def batch_loss(model, cfg: TrainConfig, data: WindowData, rng, device, split: str = "train"):
@@ -183,6 +187,42 @@ def _jitter(e: np.ndarray, cfg: TrainConfig, rng: np.random.Generator, split: st
         return e
     shape = (e.shape[0], *([1] * (e.ndim - 2)), e.shape[-1])
     return (e + rng.normal(0.0, 1.0, shape) * sigma).astype(np.float32)
+
+
+def warm_start(cfg: TrainConfig, arch: dict, data: WindowData) -> tuple[object, dict, dict]:
+    """``--init-from``: the source checkpoint cut down to ``arch`` (model, its normalisation, a record)."""
+    import torch
+
+    from eat_deploy.learning.shrink import check_compatible, shrink
+    from eat_deploy.policy.base import PolicyError, resolve
+    from eat_deploy.policy.sequence import load_model
+
+    try:
+        path = resolve(cfg.init_from)
+        src_cfg = json.loads((path / "config.json").read_text())
+        source = load_model(path, src_cfg)
+    except (PolicyError, OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"--init-from: {exc}") from None
+    check_compatible(src_cfg.get("kind"), src_cfg.get("architecture", {}), cfg.model, arch, cfg.init_from)
+    split = "val" if data.val is not None else "train"
+
+    def tensors(b):
+        o, a, e, t, v = b
+        return (torch.from_numpy(o), torch.from_numpy(a), torch.from_numpy(e) if cfg.model == "eat" else None,
+                torch.from_numpy(t), torch.from_numpy(v))
+
+    rng = np.random.default_rng(cfg.seed)
+    batches = [tensors(data.sample(rng, cfg.batch_size, cfg.context_len())) for _ in range(8)]
+
+    def loss_of(model) -> float:
+        r = np.random.default_rng(999)
+        with torch.no_grad():
+            return float(np.mean([batch_loss(model, cfg, data, r, "cpu", split).item() for _ in range(16)]))
+
+    model, record = shrink(source, arch, batches, loss_of)
+    norm = {k: np.asarray(v, np.float32) for k, v in src_cfg["normalization"].items()}
+    record = {"from": str(path), "from_model_sha256": src_cfg.get("model_sha256"), **record}
+    return model, norm, record
 
 
 def lr_at(cfg: TrainConfig, progress: float, step: int) -> float:
@@ -264,19 +304,30 @@ def train(cfg: TrainConfig, data_path: Path, out: Path, *, resume: bool = False,
         norm["emb_mean"], norm["emb_std"] = np.zeros(1, np.float32), np.ones(1, np.float32)
     model.set_normalization({k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in norm.items()})
     model.to(device)
+    rng = np.random.default_rng([cfg.seed, rank])
+    step, elapsed, history = 0, 0.0, []
+    resuming = resume and (out / "train_state.json").is_file()
+    init = None
+    if cfg.init_from and not resuming:
+        model, norm, init = warm_start(cfg, arch, data)
+        model.to(device)
+        if rank == 0:
+            log(f"warm start from {init['from']}: {init['source_params']:,} -> {init['params']:,} params, "
+                f"validation loss {init['source_val_loss']} -> {init['val_loss']} before training")
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2 and "embed_t" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.dim() >= 2 and "embed_t" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95))
-    rng = np.random.default_rng([cfg.seed, rank])
-    step, elapsed, history = 0, 0.0, []
-    if resume and (out / "train_state.json").is_file():
+    if resuming:
         from eat_deploy.policy.sequence import load_model
 
         prev_cfg = json.loads((out / "config.json").read_text())
         if prev_cfg.get("kind") != cfg.model or prev_cfg.get("architecture") != arch:
             raise UserError(f"{out}: cannot resume, its checkpoint is a different model or architecture")
         model.load_state_dict(load_model(out, prev_cfg).state_dict())
+        init = prev_cfg.get("training", {}).get("init")
+        if init is not None:  # a warm-started run keeps its source's normalisation
+            norm = {k: np.asarray(v, np.float32) for k, v in prev_cfg["normalization"].items()}
         st = load_train_state(out, opt)
         step, elapsed, history = st["step"], st["elapsed_s"], st.get("history", [])
         rngs = st.get("rng", {})
@@ -316,6 +367,8 @@ def train(cfg: TrainConfig, data_path: Path, out: Path, *, resume: bool = False,
             "context_steps": cfg.context_len() if cfg.model != "eabc" else 1,
             "params": model.num_params(),
         }
+        if init is not None:
+            training["init"] = init
         save_checkpoint(out, cfg.model, model, arch, norm=norm,
                         emb_range=None if cfg.model == "transformer" else data.emb_range, training=training,
                         onnx=final and cfg.export_onnx and cfg.model == "eat" and cfg.mode == "banded")

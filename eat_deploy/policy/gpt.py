@@ -59,6 +59,8 @@ class GPTConfig:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.horizon < 1:
             raise ValueError("horizon must be >= 1")
+        if self.n_layer < 1 or self.mlp_ratio < 1:
+            raise ValueError(f"n_layer and mlp_ratio must be >= 1, got {self.n_layer} and {self.mlp_ratio}")
         if self.d_model % self.n_head:
             raise ValueError(f"d_model {self.d_model} is not divisible by n_head {self.n_head}")
 

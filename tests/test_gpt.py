@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -164,3 +166,18 @@ def test_bench_policy_fields(banded_ckpt):
         assert isinstance(res[k], float) and res[k] >= 0
     assert res["max_abs_diff"] <= 1e-5
     assert res["max_abs_diff_torch_step"] <= 1e-5
+
+
+def test_bench_policy_times_an_untrained_architecture():
+    from eat_deploy.learning.bench import bench_policy
+
+    res = bench_policy("eat", steps=20, warmup=2, horizon=4, architecture=(32, 1, 2))
+    assert (res["d_model"], res["n_layer"], res["mlp_ratio"], res["horizon"]) == (32, 1, 2, 4)
+    assert res["policy"] == "untrained-stand-in" and "--architecture 32,1,2" in res["note"]
+    assert res["max_abs_diff"] <= 1e-5
+
+
+def test_bench_policy_bad_architecture_is_one_line():
+    r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "bench", "policy", "--architecture", "128,x"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "Traceback" not in r.stderr and "WIDTH,LAYERS,MLP_RATIO" in r.stderr

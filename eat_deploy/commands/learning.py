@@ -154,10 +154,21 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         policy: str = typer.Option("eat", help="bundled name or checkpoint path (a banded EAT)"),
         steps: int = typer.Option(1000, help="timed control steps"),
         horizon: int = typer.Option(20, help="H of the untrained stand-in when the policy is missing"),
+        architecture: str = typer.Option("", help="WIDTH,LAYERS,MLP_RATIO: time an untrained banded EAT of this "
+                                         "size instead of --policy (to size a model for a computer before training)"),
         as_json: bool = typer.Option(False, "--json"),
     ) -> None:
         """One robot, one thread: ONNX Runtime cached step vs eager re-encoding of the window."""
         from eat_deploy.learning.bench import bench_policy
 
-        res = bench_policy(policy, steps=steps, horizon=horizon)
+        arch = None
+        if architecture:
+            try:
+                arch = tuple(int(x) for x in architecture.split(","))
+            except ValueError:
+                arch = ()
+            if len(arch) != 3 or min(arch) < 1:
+                raise UserError(f"--architecture must be WIDTH,LAYERS,MLP_RATIO (positive integers), got "
+                                f"{architecture!r}")
+        res = bench_policy(policy, steps=steps, horizon=horizon, architecture=arch)
         print(json.dumps(res) if as_json else "\n".join(f"{k}: {v}" for k, v in res.items()))

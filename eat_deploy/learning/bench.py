@@ -19,11 +19,12 @@ import time
 import numpy as np
 
 
-def _stand_in(horizon: int):
-    """An untrained 3-layer width-128 banded EAT, when no trained one is available."""
+def _stand_in(horizon: int, d_model: int = 128, n_layer: int = 3, mlp_ratio: int = 4):
+    """An untrained banded EAT: when no trained one is available, or to time an architecture before training it."""
     from eat_deploy.policy.gpt import GPT, GPTConfig
 
-    return GPT(GPTConfig(horizon=horizon, d_model=128, n_layer=3, n_head=1, dropout=0.0)).eval()
+    return GPT(GPTConfig(horizon=horizon, d_model=d_model, n_layer=n_layer, n_head=1, dropout=0.0,
+                         mlp_ratio=mlp_ratio)).eval()
 
 
 def _pct(ts: list[float]) -> tuple[float, float, float]:
@@ -31,7 +32,9 @@ def _pct(ts: list[float]) -> tuple[float, float, float]:
     return round(float(np.percentile(a, 50)), 4), round(float(np.percentile(a, 99)), 4), round(float(a.mean()), 4)
 
 
-def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warmup: int = 50, seed: int = 0) -> dict:
+def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warmup: int = 50, seed: int = 0,
+                 architecture: tuple[int, int, int] | None = None) -> dict:
+    """Time the policy's step three ways; ``architecture`` = (width, layers, MLP ratio) times an untrained one."""
     import tempfile
     from pathlib import Path
 
@@ -43,14 +46,20 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
     torch.set_num_threads(1)
     note = None
     try:
+        if architecture is not None:
+            raise PolicyError(f"--architecture {','.join(map(str, architecture))}: timed an untrained banded EAT "
+                              f"of that size with H={horizon}")
         pol = load_policy(policy)
         model = getattr(pol, "model", None)
         if model is None or not hasattr(model, "step"):
             raise PolicyError(f"{policy} is not a sequence model")
         name = pol.name
     except PolicyError as exc:
-        model, name = _stand_in(horizon), "untrained-stand-in"
-        note = f"{exc}; timed an untrained 3-layer width-128 banded EAT with H={horizon}"
+        if architecture is not None:
+            model, name, note = _stand_in(horizon, *architecture), "untrained-stand-in", str(exc)
+        else:
+            model, name = _stand_in(horizon), "untrained-stand-in"
+            note = f"{exc}; timed an untrained 3-layer width-128 banded EAT with H={horizon}"
     cfg = model.cfg
     if cfg.mode != "banded":
         note = (note or "") + f" {name} is windowed: its step is not exact; timed its architecture anyway"
@@ -125,7 +134,8 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
     s50, s99, smean = _pct(ts_step)
     res = {
         "policy": name, "mode": cfg.mode, "horizon": cfg.horizon, "d_model": cfg.d_model, "n_layer": cfg.n_layer,
-        "params": int(sum(p.numel() for p in model.parameters())), "robots": 1, "threads": 1, "steps": steps,
+        "mlp_ratio": cfg.mlp_ratio, "params": int(sum(p.numel() for p in model.parameters())),
+        "robots": 1, "threads": 1, "steps": steps,
         "p50_ms": p50, "p99_ms": p99, "mean_ms": mean,
         "recompute_p50_ms": r50, "recompute_p99_ms": r99, "recompute_mean_ms": rmean,
         "torch_step_p50_ms": s50, "torch_step_p99_ms": s99,

@@ -85,6 +85,10 @@ def train_command(cfg_json: dict) -> str:
     if c["model"] != "eabc":
         parts.append(f"--horizon {c['horizon']} --mode {c['mode']} --width {c['d_model']} --layers {c['n_layer']} "
                      f"--heads {c['n_head']}")
+        if c.get("mlp_ratio", 4) != 4:
+            parts.append(f"--mlp-ratio {c['mlp_ratio']}")
+        if c.get("init_from"):
+            parts.append(f"--init-from {shlex.quote(c['init_from'])}")
     else:
         parts.append(f"--hidden {','.join(map(str, c['hidden']))}")
     parts.append(f"--steps {c['steps']} --batch-size {c['batch_size']} --lr {c['lr']} --seed {c['seed']}")

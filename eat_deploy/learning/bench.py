@@ -8,7 +8,7 @@ Three ways to produce a_t for the same banded model, same inputs:
   Transformer code does).
 
 ``max_abs_diff`` is the largest difference between the ONNX step's actions and the actions of
-the training forward pass over the whole episode (torch), over all timed steps.
+the training forward pass over the whole episode (torch), over all steps of all rounds.
 """
 
 from __future__ import annotations
@@ -32,9 +32,62 @@ def _pct(ts: list[float]) -> tuple[float, float, float]:
     return round(float(np.percentile(a, 50)), 4), round(float(np.percentile(a, 99)), 4), round(float(a.mean()), 4)
 
 
+def _onnx_episode(step, obs: np.ndarray, emb: np.ndarray, act_dim: int) -> tuple[np.ndarray, list[float]]:
+    """One episode of the exported cached step, as the control loop runs it: actions and step times [s]."""
+    prev = np.zeros((1, act_dim), np.float32)
+    acts, ts = [], []
+    for t in range(len(obs)):
+        t0 = time.perf_counter()
+        prev = step(prev, emb, obs[t:t + 1], t)
+        ts.append(time.perf_counter() - t0)
+        acts.append(prev[0])
+    return np.stack(acts), ts
+
+
+def _torch_step_episode(model, o, a_t, emb) -> tuple[np.ndarray, list[float]]:
+    """The same cached step in eager PyTorch, fed the ONNX episode's actions: its actions and times."""
+    import torch
+
+    k, v, valid = model.init_cache(1)
+    prev = torch.zeros(1, model.cfg.act_dim)
+    acts, ts = [], []
+    for t in range(o.shape[1]):
+        t0 = time.perf_counter()
+        a, k, v, valid = model.step(prev, emb, o[:, t], torch.tensor([t]), k, v, valid)
+        ts.append(time.perf_counter() - t0)
+        acts.append(a[0].numpy())
+        prev = a_t[:, t]
+    return np.stack(acts), ts
+
+
+def _recompute_episode(model, o, a_t, emb) -> list[float]:
+    """Decision Transformer's way: the last H steps re-encoded in eager PyTorch at every step; times."""
+    import torch
+
+    cfg, h = model.cfg, model.cfg.horizon
+    ts = []
+    for t in range(o.shape[1]):
+        lo = max(0, t - h + 1)
+        m = t - lo + 1
+        obs_w, act_w = torch.zeros(1, h, cfg.obs_dim), torch.zeros(1, h, cfg.act_dim)
+        tim, val = torch.zeros(1, h, dtype=torch.long), torch.zeros(1, h, dtype=torch.bool)
+        t0 = time.perf_counter()
+        obs_w[0, h - m:] = o[0, lo:t + 1]
+        act_w[0, h - m:] = a_t[0, lo:t + 1]
+        tim[0, h - m:] = torch.arange(lo, t + 1)
+        val[0, h - m:] = True
+        model(obs_w, act_w, emb[None].expand(1, h, -1) if cfg.emb_dim else None, tim, val)
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
 def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warmup: int = 50, seed: int = 0,
-                 architecture: tuple[int, int, int] | None = None) -> dict:
-    """Time the policy's step three ways; ``architecture`` = (width, layers, MLP ratio) times an untrained one."""
+                 architecture: tuple[int, int, int] | None = None, rounds: int = 5) -> dict:
+    """Time the policy's step three ways; ``architecture`` = (width, layers, MLP ratio) times an untrained one.
+
+    ONNX and re-encoding episodes alternate ``rounds`` times, so both sample the same seconds of the
+    machine: a VM's core speed drifts within seconds, and a ratio of two tails timed at different
+    moments measured that drift as much as the methods (docs/performance.md)."""
     import tempfile
     from pathlib import Path
 
@@ -67,6 +120,7 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
     n = steps + warmup
     obs = (model.obs_mean.numpy() + model.obs_std.numpy() * rng.standard_normal((n, cfg.obs_dim))).astype(np.float32)
     emb = np.array([[0.30, 0.20, 0.20]], np.float32) if cfg.emb_dim else np.zeros((1, 1), np.float32)
+    ts, ts_rec, diff = [], [], 0.0
     with tempfile.TemporaryDirectory() as d:
         onnx_path = Path(d) / "step.onnx"
         p = getattr(locals().get("pol"), "path", None)
@@ -74,68 +128,31 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
             onnx_path = Path(p) / "model.onnx"
         else:
             export_step_onnx(model, onnx_path)
-        # ONNX cached step, as the control loop runs it ------------------------------------
-        step = OnnxStep(onnx_path, threads=1).rolling(*(x.numpy() for x in model.init_cache(1)))
-        prev = np.zeros((1, cfg.act_dim), np.float32)
-        acts, ts = [], []
+        sess = OnnxStep(onnx_path, threads=1)
+    with torch.inference_mode():
+        o = torch.from_numpy(obs)[None]
         gc.collect()
         gc.freeze()  # as the controller does before its loop
-        for t in range(n):
-            t0 = time.perf_counter()
-            a = step(prev, emb, obs[t:t + 1], t)
-            dt = time.perf_counter() - t0
-            if t >= warmup:
-                ts.append(dt)
-            acts.append(a[0])
-            prev = a
-        onnx_acts = np.stack(acts)
+        for _ in range(rounds):
+            step = sess.rolling(*(x.numpy() for x in model.init_cache(1)))
+            onnx_acts, t_onnx = _onnx_episode(step, obs, emb, cfg.act_dim)
+            ts += t_onnx[warmup:]
+            a_t = torch.from_numpy(onnx_acts)[None]
+            # reference: the training forward pass over the whole episode, with the actions taken
+            e_t = torch.from_numpy(emb)[None].expand(1, n, emb.shape[1]) if cfg.emb_dim else None
+            ref = model(o, a_t, e_t, torch.arange(n)[None]).numpy()[0]
+            diff = max(diff, float(np.abs(ref - onnx_acts).max()))
+            ts_rec += _recompute_episode(model, o, a_t, torch.from_numpy(emb))[warmup:]
+        step_acts, ts_step = _torch_step_episode(model, o, a_t, torch.from_numpy(emb))
+        diff_step = float(np.abs(step_acts - ref).max())
+        ts_step = ts_step[warmup:]
     p50, p99, mean = _pct(ts)
-    with torch.inference_mode():
-        # reference: the training forward pass over the whole episode, with the actions taken
-        o = torch.from_numpy(obs)[None]
-        a_t = torch.from_numpy(onnx_acts)[None]
-        e_t = torch.from_numpy(emb)[None].expand(1, n, emb.shape[1]) if cfg.emb_dim else None
-        ref = model(o, a_t, e_t, torch.arange(n)[None]).numpy()[0]
-        diff = float(np.abs(ref - onnx_acts).max())
-        # eager cached step
-        k2, v2, cv2 = model.init_cache(1)
-        prev_t = torch.zeros(1, cfg.act_dim)
-        ts_step, step_acts = [], []
-        et = torch.from_numpy(emb)
-        for t in range(n):
-            t0 = time.perf_counter()
-            a, k2, v2, cv2 = model.step(prev_t, et, o[:, t], torch.tensor([t]), k2, v2, cv2)
-            dt = time.perf_counter() - t0
-            if t >= warmup:
-                ts_step.append(dt)
-            step_acts.append(a[0].numpy())
-            prev_t = a_t[:, t]
-        diff_step = float(np.abs(np.stack(step_acts) - ref).max())
-        # eager re-encoding of the last H steps
-        h = cfg.horizon
-        ts_rec = []
-        for t in range(n):
-            lo = max(0, t - h + 1)
-            obs_w = torch.zeros(1, h, cfg.obs_dim)
-            act_w = torch.zeros(1, h, cfg.act_dim)
-            tim = torch.zeros(1, h, dtype=torch.long)
-            val = torch.zeros(1, h, dtype=torch.bool)
-            m = t - lo + 1
-            t0 = time.perf_counter()
-            obs_w[0, h - m:] = o[0, lo:t + 1]
-            act_w[0, h - m:] = a_t[0, lo:t + 1]
-            tim[0, h - m:] = torch.arange(lo, t + 1)
-            val[0, h - m:] = True
-            model(obs_w, act_w, et[None].expand(1, h, -1) if cfg.emb_dim else None, tim, val)
-            dt = time.perf_counter() - t0
-            if t >= warmup:
-                ts_rec.append(dt)
     r50, r99, rmean = _pct(ts_rec)
     s50, s99, smean = _pct(ts_step)
     res = {
         "policy": name, "mode": cfg.mode, "horizon": cfg.horizon, "d_model": cfg.d_model, "n_layer": cfg.n_layer,
         "mlp_ratio": cfg.mlp_ratio, "params": int(sum(p.numel() for p in model.parameters())),
-        "robots": 1, "threads": 1, "steps": steps,
+        "robots": 1, "threads": 1, "steps": steps, "rounds": rounds,
         "p50_ms": p50, "p99_ms": p99, "mean_ms": mean,
         "recompute_p50_ms": r50, "recompute_p99_ms": r99, "recompute_mean_ms": rmean,
         "torch_step_p50_ms": s50, "torch_step_p99_ms": s99,

@@ -172,7 +172,7 @@ def load_model(path: Path, config: dict):
 
 
 def export_step_onnx(model, out: Path, batch: int = 1) -> Path:
-    """Export the rolling-cache step of a banded GPT to ONNX (dynamo exporter, opset 18)."""
+    """Export the rolling-cache step of a banded GPT to ONNX (dynamo exporter, opset 20: GELU is one node)."""
     import contextlib
     import io
     import logging
@@ -195,7 +195,7 @@ def export_step_onnx(model, out: Path, batch: int = 1) -> Path:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.onnx.export(StepModule(model), args, str(out), input_names=ONNX_NAMES[0],
-                              output_names=ONNX_NAMES[1], dynamo=True, opset_version=18, external_data=False,
+                              output_names=ONNX_NAMES[1], dynamo=True, opset_version=20, external_data=False,
                               verbose=False)
     model.train(was_training)
     return Path(out)

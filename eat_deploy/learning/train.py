@@ -221,7 +221,7 @@ def warm_start(cfg: TrainConfig, arch: dict, data: WindowData) -> tuple[object, 
 
     model, record = shrink(source, arch, batches, loss_of)
     norm = {k: np.asarray(v, np.float32) for k, v in src_cfg["normalization"].items()}
-    record = {"from": str(path), "from_model_sha256": src_cfg.get("model_sha256"), **record}
+    record = {"from": cfg.init_from, "from_model_sha256": src_cfg.get("model_sha256"), **record}
     return model, norm, record
 
 

@@ -81,6 +81,25 @@ def _recompute_episode(model, o, a_t, emb) -> list[float]:
     return ts
 
 
+def _model_to_time(policy: str, horizon: int, architecture: tuple[int, int, int] | None):
+    """(model, name, checkpoint folder or None, note): the policy's GPT, or an untrained stand-in."""
+    from eat_deploy.policy.base import PolicyError, load_policy
+
+    if architecture is not None:
+        return (_stand_in(horizon, *architecture), "untrained-stand-in", None,
+                f"--architecture {','.join(map(str, architecture))}: timed an untrained banded EAT of that size "
+                f"with H={horizon}")
+    try:
+        pol = load_policy(policy)
+        model = getattr(pol, "model", None)
+        if model is None or not hasattr(model, "step"):
+            raise PolicyError(f"{policy} is not a sequence model")
+        return model, pol.name, getattr(pol, "path", None), None
+    except PolicyError as exc:
+        return (_stand_in(horizon), "untrained-stand-in", None,
+                f"{exc}; timed an untrained 3-layer width-128 banded EAT with H={horizon}")
+
+
 def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warmup: int = 50, seed: int = 0,
                  architecture: tuple[int, int, int] | None = None, rounds: int = 5) -> dict:
     """Time the policy's step three ways; ``architecture`` = (width, layers, MLP ratio) times an untrained one.
@@ -93,26 +112,10 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
 
     import torch
 
-    from eat_deploy.policy.base import PolicyError, load_policy
     from eat_deploy.policy.sequence import OnnxStep, export_step_onnx
 
     torch.set_num_threads(1)
-    note = None
-    try:
-        if architecture is not None:
-            raise PolicyError(f"--architecture {','.join(map(str, architecture))}: timed an untrained banded EAT "
-                              f"of that size with H={horizon}")
-        pol = load_policy(policy)
-        model = getattr(pol, "model", None)
-        if model is None or not hasattr(model, "step"):
-            raise PolicyError(f"{policy} is not a sequence model")
-        name = pol.name
-    except PolicyError as exc:
-        if architecture is not None:
-            model, name, note = _stand_in(horizon, *architecture), "untrained-stand-in", str(exc)
-        else:
-            model, name = _stand_in(horizon), "untrained-stand-in"
-            note = f"{exc}; timed an untrained 3-layer width-128 banded EAT with H={horizon}"
+    model, name, path, note = _model_to_time(policy, horizon, architecture)
     cfg = model.cfg
     if cfg.mode != "banded":
         note = (note or "") + f" {name} is windowed: its step is not exact; timed its architecture anyway"
@@ -123,9 +126,8 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
     ts, ts_rec, diff = [], [], 0.0
     with tempfile.TemporaryDirectory() as d:
         onnx_path = Path(d) / "step.onnx"
-        p = getattr(locals().get("pol"), "path", None)
-        if p is not None and (Path(p) / "model.onnx").is_file():
-            onnx_path = Path(p) / "model.onnx"
+        if path is not None and (Path(path) / "model.onnx").is_file():
+            onnx_path = Path(path) / "model.onnx"  # the shipped export, as the control loop runs it
         else:
             export_step_onnx(model, onnx_path)
         sess = OnnxStep(onnx_path, threads=1)

@@ -45,12 +45,10 @@ def mlp_importance(model, batches) -> list:
     import torch
 
     sums = [torch.zeros(b.mlp[0].out_features) for b in model.blocks]
-    count = [0]
 
     def hook(i):
         def f(_mod, _inp, out):
             sums[i] += out.abs().flatten(0, -2).mean(0).detach().cpu()
-            count[0] += i == 0
         return f
 
     handles = [b.mlp[1].register_forward_hook(hook(i)) for i, b in enumerate(model.blocks)]
@@ -61,8 +59,8 @@ def mlp_importance(model, batches) -> list:
     finally:
         for h in handles:
             h.remove()
-    return [s / max(count[0], 1) * b.mlp[2].weight.detach().cpu().norm(dim=0) for s, b in zip(sums, model.blocks,
-                                                                                              strict=True)]
+    n = max(len(batches), 1)
+    return [s / n * b.mlp[2].weight.detach().cpu().norm(dim=0) for s, b in zip(sums, model.blocks, strict=True)]
 
 
 def prune_mlp(model, importance: list, hidden: int) -> list[list[int]]:

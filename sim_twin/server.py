@@ -243,7 +243,7 @@ class TwinServer:
         twin = self.twin
         k = twin.physics_steps
         if k % self._data_every == 0:
-            self._drain()  # the stock controller copies the latest command each tick
+            lcm_io.drain(self.lc)  # the stock controller copies the latest command each tick
             self.publish_state()
         if k % self._imu_every == 0:
             self.publish_imu()
@@ -276,13 +276,9 @@ class TwinServer:
             self._tick(steps, read_back)
             n -= steps
 
-    def _drain(self) -> None:
-        """Dispatch every message waiting (LCM hands out one per call)."""
-        lcm_io.drain(self.lc)
-
     def poll(self) -> None:
         """Take every message waiting, without blocking (paused or in-process use)."""
-        self._drain()
+        lcm_io.drain(self.lc)
         if self._pending_steps > 0:
             steps, self._pending_steps = self._pending_steps, 0
             self.advance(steps * self.twin.dt)

@@ -24,6 +24,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory):
+    """A tiny synthetic expert dataset (3 trajectories x 80 steps) for the training tests (read-only)."""
+    from eat_deploy.learning.synthetic import make_dataset
+
+    return make_dataset(tmp_path_factory.mktemp("data") / "tiny.h5", trajectories=3, steps=80)
+
+
 @pytest.fixture
 def netns_url(monkeypatch) -> str:
     """LCM URL for multi-process tests; set as $LCM_DEFAULT_URL for child processes too."""

@@ -70,13 +70,6 @@ def test_a_warm_start_can_only_cut_down():
         check_compatible("transformer", arch, "eat", arch, "src")
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    from eat_deploy.learning.synthetic import make_dataset
-
-    return make_dataset(tmp_path_factory.mktemp("data") / "tiny.h5", trajectories=3, steps=80)
-
-
 def test_train_init_from_records_the_cut_and_resumes(dataset, tmp_path):
     from eat_deploy.learning.train import TrainConfig, train
     from eat_deploy.policy.base import load_policy

@@ -24,13 +24,6 @@ TINY = dict(horizon=4, d_model=32, n_layer=2, n_head=2, batch_size=16, warmup=10
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    from eat_deploy.learning.synthetic import make_dataset
-
-    return make_dataset(tmp_path_factory.mktemp("data") / "tiny.h5", trajectories=3, steps=80)
-
-
-@pytest.fixture(scope="module")
 def trained(dataset, tmp_path_factory) -> dict:
     out = {}
     root = tmp_path_factory.mktemp("runs")

@@ -172,12 +172,19 @@ def batch_loss(model, cfg: TrainConfig, data: WindowData, rng, device, split: st
         pred = model(o, e)
         return (((pred - a) / raw.act_std) ** 2).mean()
     o, a, e, t, v = data.sample(rng, cfg.batch_size, cfg.context_len(), split)
-    o, a, e = (torch.from_numpy(x).to(device) for x in (o, a, _jitter(e, cfg, rng, split)))
-    t, v = torch.from_numpy(t).to(device), torch.from_numpy(v).to(device)
-    pred = model(o, a, e if cfg.model == "eat" else None, t, v)
+    o, a, e, t, v = window_tensors((o, a, _jitter(e, cfg, rng, split), t, v), cfg, device)
+    pred = model(o, a, e, t, v)
     err = (((pred - a) / raw.act_std) ** 2).mean(-1)
     w = v.float()
     return (err * w).sum() / w.sum().clamp(min=1.0)
+
+
+def window_tensors(window: tuple, cfg: TrainConfig, device="cpu") -> tuple:
+    """A sampled window (obs, act, emb, timesteps, valid) as the sequence model's inputs (e only for EAT)."""
+    import torch
+
+    o, a, e, t, v = (torch.from_numpy(x).to(device) for x in window)
+    return o, a, e if cfg.model == "eat" else None, t, v
 
 
 def _jitter(e: np.ndarray, cfg: TrainConfig, rng: np.random.Generator, split: str) -> np.ndarray:
@@ -206,13 +213,8 @@ def warm_start(cfg: TrainConfig, arch: dict, data: WindowData) -> tuple[object, 
     check_compatible(src_cfg.get("kind"), src_cfg.get("architecture", {}), cfg.model, arch, cfg.init_from)
     split = "val" if data.val is not None else "train"
 
-    def tensors(b):
-        o, a, e, t, v = b
-        return (torch.from_numpy(o), torch.from_numpy(a), torch.from_numpy(e) if cfg.model == "eat" else None,
-                torch.from_numpy(t), torch.from_numpy(v))
-
     rng = np.random.default_rng(cfg.seed)
-    batches = [tensors(data.sample(rng, cfg.batch_size, cfg.context_len())) for _ in range(8)]
+    batches = [window_tensors(data.sample(rng, cfg.batch_size, cfg.context_len()), cfg) for _ in range(8)]
 
     def loss_of(model) -> float:
         r = np.random.default_rng(999)

@@ -12,6 +12,7 @@ from pathlib import Path
 import lcm
 import numpy as np
 import pytest
+from sessions import stopped_on_stale_state
 from typer.testing import CliRunner
 
 from eat_deploy.replay.reader import HEADER_SIZE, scan_log, write_log
@@ -372,9 +373,7 @@ def _logged_session(netns_url: str, root: Path, policy_dir: Path) -> tuple:
 @pytest.mark.netns
 def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir):
     run, logger_log, run_log_path, twin_log = _logged_session(netns_url, tmp_path / "a", policy_dir)
-    if run.returncode == 4 and "stale state" in run.stderr:
-        # the safety layer did its job on a VM stall of the realtime twin (seen once: 57 ms > 50 ms); this
-        # test is about logging and replay, so one fresh session more, and a second stall still fails it
+    if stopped_on_stale_state(run):  # this test is about logging and replay: one fresh session more
         run, logger_log, run_log_path, twin_log = _logged_session(netns_url, tmp_path / "b", policy_dir)
     assert run.returncode == 0, run.stderr
     # the acceptance check: a fresh `run --log` log, re-run policy, difference <= 1e-4

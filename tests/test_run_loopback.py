@@ -20,6 +20,7 @@ from pathlib import Path
 import lcm
 import numpy as np
 import pytest
+from sessions import stopped_on_stale_state
 
 from lcm_types import eat_telemetry_t
 from lcm_types.fast import decode_leg_control_command
@@ -206,29 +207,13 @@ def _bundled() -> list[str]:
     return bundled_names()
 
 
-@pytest.mark.parametrize("shape", WALK_SHAPES, ids=lambda s: ",".join(map(str, s)))
-def test_walking_shapes_travel_forward(shape):
-    policy, why = _policy_for(shape)
-    if policy is None:
-        pytest.skip(why)
-    e = ",".join(map(str, shape))
+def _walk(policy: str, e: str) -> subprocess.CompletedProcess:
+    """A realtime twin of shape ``e`` and a 10 s ``eat-deploy run --json`` of ``policy`` against it."""
     twin = _twin("--embodiment", e, "--realtime", "--seconds", "40")
     try:
-        run = subprocess.run(
-            [
-                *CLI,
-                "run",
-                "--policy",
-                policy,
-                "--embodiment",
-                e,
-                "--lcm-url",
-                URL,
-                "--yes",
-                "--seconds",
-                "10",
-                "--json",
-            ],
+        return subprocess.run(
+            [*CLI, "run", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes", "--seconds", "10",
+             "--json"],
             capture_output=True,
             text=True,
             env=_env(),
@@ -236,6 +221,16 @@ def test_walking_shapes_travel_forward(shape):
         )
     finally:
         _stop(twin)
+
+
+@pytest.mark.parametrize("shape", WALK_SHAPES, ids=lambda s: ",".join(map(str, s)))
+def test_walking_shapes_travel_forward(shape):
+    policy, why = _policy_for(shape)
+    if policy is None:
+        pytest.skip(why)
+    run = _walk(policy, ",".join(map(str, shape)))
+    if stopped_on_stale_state(run):  # this test is about walking: one fresh session more
+        run = _walk(policy, ",".join(map(str, shape)))
     assert run.returncode == 0, run.stderr
     s = json.loads(run.stdout)
     print(

@@ -422,6 +422,19 @@ def test_one_writer_per_session(tmp_path):
     Session(d, lock=True)
 
 
+def _wait_for_twin_state(url: str, twin: subprocess.Popen, timeout: float = 30.0) -> None:
+    """Block until the twin publishes leg_control_data on ``url``."""
+    import lcm
+
+    lc, seen = lcm.LCM(url), []
+    sub = lc.subscribe("leg_control_data", lambda channel, data: seen.append(channel))
+    end = time.monotonic() + timeout
+    while not seen and time.monotonic() < end and twin.poll() is None:
+        lc.handle_timeout(100)
+    lc.unsubscribe(sub)
+    assert seen, f"no state from the twin within {timeout} s: {twin.stderr.read() if twin.poll() is not None else ''}"
+
+
 @pytest.mark.netns
 @pytest.mark.timeout(240)
 def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_url):
@@ -435,18 +448,25 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
         pytest.skip("needs the bundled ppo-single policy")
     d = tmp_path / "hw"
     env = dict(_env(), LCM_DEFAULT_URL=netns_url)
+    # real-time priority, as in the loopback tests: a normal-priority twin on the loaded 2-core CI machine stalls
     twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--embodiment", "0.32,0.23,0.24",
-                             "--seconds", "90"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                             "--seconds", "120", "--quiet", "--rt-priority", "10"], env=env, cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
+        _wait_for_twin_state(netns_url, twin)  # `run` refuses after 5 s without state: start it only then
         child = pexpect.spawn(CLI[0], CLI[1:] + ["--session", str(d), "--iterations", "1", "--seed", "0",
                                                 "--controller", "ppo-single", "--launch-run", "--run-seconds", "2"],
                               encoding="utf-8", dimensions=(40, 120), env=env, cwd=str(ROOT), timeout=90)
         child.expect(BUILD)  # seed 0 suggests (0.32, 0.23, 0.24) first, the twin's shape
         child.sendline("y")
-        child.expect("start eat-deploy run")
-        child.sendline("y")
-        child.expect("press Enter")
+        for attempt in range(2):
+            child.expect("start eat-deploy run")
+            child.sendline("y")
+            if child.expect(["press Enter", "result of trial 1"]) == 0:
+                break
+            # `run` stopped before standing: only a VM stall (stale state) earns the one re-run
+            assert attempt == 0 and "stale state" in child.before, child.before
+            child.sendline("r")
         child.sendline("")
         child.expect(r"eat-deploy run: exit 0, odometry distance")
         child.expect("result of trial 1")

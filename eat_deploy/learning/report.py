@@ -29,6 +29,8 @@ METHODS = [
     ("eat-large", "EAT before the cut: width 128, 3 blocks, 4x MLP (session 3's bundle; eat is cut from it)",
      "ablation"),
     ("eat-small-a", "EAT cut to 2 blocks and a 2x MLP (the other cut tried)", "ablation"),
+    ("transformer-large", "Transformer before the cut: 3 blocks (session 2's bundle; transformer is cut from it)",
+     "ablation"),
     ("eat-no-jitter", "EAT without embodiment jitter (the paper's recipe)", "ablation"),
     ("eat-raw-e", "EAT with e not clamped to the trained range (extrapolates)", "ablation"),
     ("eabc-clamped-e", "EABC with e clamped to the trained range", "ablation"),

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sessions import wait_for_twin_state
 from typer.testing import CliRunner
 
 from sim_twin import robot
@@ -189,7 +190,6 @@ def test_live_excitation_against_the_twin_over_udpm(netns_url, tmp_path):
     import signal
     import subprocess
     import sys
-    import time
 
     from eat_deploy.replay.reader import scan_log
     from eat_deploy.replay.summary import summarise
@@ -199,7 +199,7 @@ def test_live_excitation_against_the_twin_over_udpm(netns_url, tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     log = tmp_path / "excite.lcmlog"
     try:
-        time.sleep(1.0)
+        wait_for_twin_state(netns_url, twin)
         r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "calibrate", "excite", "--on-stand", "--log",
                             str(log), "--lcm-url", netns_url], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sessions import wait_for_twin_state
 
 from eat_deploy.errors import UserError
 from eat_deploy.evolve import inputs
@@ -422,19 +423,6 @@ def test_one_writer_per_session(tmp_path):
     Session(d, lock=True)
 
 
-def _wait_for_twin_state(url: str, twin: subprocess.Popen, timeout: float = 30.0) -> None:
-    """Block until the twin publishes leg_control_data on ``url``."""
-    import lcm
-
-    lc, seen = lcm.LCM(url), []
-    sub = lc.subscribe("leg_control_data", lambda channel, data: seen.append(channel))
-    end = time.monotonic() + timeout
-    while not seen and time.monotonic() < end and twin.poll() is None:
-        lc.handle_timeout(100)
-    lc.unsubscribe(sub)
-    assert seen, f"no state from the twin within {timeout} s: {twin.stderr.read() if twin.poll() is not None else ''}"
-
-
 @pytest.mark.netns
 @pytest.mark.timeout(240)
 def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_url):
@@ -453,7 +441,7 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
                              "--seconds", "120", "--quiet", "--rt-priority", "10"], env=env, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_twin_state(netns_url, twin)  # `run` refuses after 5 s without state: start it only then
+        wait_for_twin_state(netns_url, twin)
         child = pexpect.spawn(CLI[0], CLI[1:] + ["--session", str(d), "--iterations", "1", "--seed", "0",
                                                 "--controller", "ppo-single", "--launch-run", "--run-seconds", "2"],
                               encoding="utf-8", dimensions=(40, 120), env=env, cwd=str(ROOT), timeout=90)

@@ -12,7 +12,7 @@ from pathlib import Path
 import lcm
 import numpy as np
 import pytest
-from sessions import stopped_on_stale_state
+from sessions import stopped_on_stale_state, wait_for_twin_state
 from typer.testing import CliRunner
 
 from eat_deploy.replay.reader import HEADER_SIZE, scan_log, write_log
@@ -358,7 +358,7 @@ def _logged_session(netns_url: str, root: Path, policy_dir: Path) -> tuple:
                              "10", "--seconds", "30", "--record", str(twin_log), "--lcm-url", netns_url],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        time.sleep(1.0)
+        wait_for_twin_state(netns_url, twin)
         run = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "run", "--policy", str(policy_dir),
                               "--embodiment", "0.30,0.195,0.195", "--yes", "--seconds", "2", "--quiet", "--json",
                               "--rt-priority", "20", "--log", str(run_log_path), "--lcm-url", netns_url],

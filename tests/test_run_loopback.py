@@ -20,7 +20,7 @@ from pathlib import Path
 import lcm
 import numpy as np
 import pytest
-from sessions import stopped_on_stale_state
+from sessions import stopped_on_stale_state, wait_for_twin_state
 
 from lcm_types import eat_telemetry_t
 from lcm_types.fast import decode_leg_control_command
@@ -124,6 +124,7 @@ def test_killing_the_twin_mid_walk_gets_damping_within_60_ms(tmp_path):
             stderr=subprocess.DEVNULL,
         )
     twin = _twin("--embodiment", "0.3,0.2,0.2", "--realtime", "--seconds", "60")
+    wait_for_twin_state(URL, twin)
     run = _cli(
         "run",
         "--policy",
@@ -211,6 +212,7 @@ def _walk(policy: str, e: str) -> subprocess.CompletedProcess:
     """A realtime twin of shape ``e`` and a 10 s ``eat-deploy run --json`` of ``policy`` against it."""
     twin = _twin("--embodiment", e, "--realtime", "--seconds", "40")
     try:
+        wait_for_twin_state(URL, twin)
         return subprocess.run(
             [*CLI, "run", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes", "--seconds", "10",
              "--json"],

@@ -18,6 +18,17 @@ def _threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
+def _positive_ints(text: str, option: str, what: str, count: int | None = None) -> list[int]:
+    """A comma-separated list of positive integers (``count`` of them when given), or a one-line UserError."""
+    try:
+        vals = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        vals = None
+    if vals is None or (count is not None and len(vals) != count) or any(v < 1 for v in vals):
+        raise UserError(f"{option} must be {what} (positive integers), got {text!r}")
+    return vals
+
+
 def _emb_noise(text: str) -> float | list[float]:
     """``--emb-noise``: one sigma for all of e, or three (torso, front tibia, hind tibia), in metres."""
     try:
@@ -72,10 +83,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             for f in ("config.json", "model.safetensors", "model.onnx", "train_state.json",
                       "train_state.safetensors", "log.jsonl"):
                 (out / f).unlink(missing_ok=True)
-        try:
-            hid = [int(x) for x in hidden.split(",") if x.strip()]
-        except ValueError:
-            raise UserError(f"--hidden must be comma-separated integers, got {hidden!r}") from None
+        hid = _positive_ints(hidden, "--hidden", "comma-separated layer widths")
         noise = _emb_noise(emb_noise)
         cfg = TrainConfig(model=model, horizon=horizon, mode=mode, context=context, d_model=d_model, n_layer=layers,
                           n_head=heads, mlp_ratio=mlp_ratio, dropout=dropout, hidden=hid, batch_size=batch_size,
@@ -163,12 +171,6 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         arch = None
         if architecture:
-            try:
-                arch = tuple(int(x) for x in architecture.split(","))
-            except ValueError:
-                arch = ()
-            if len(arch) != 3 or min(arch) < 1:
-                raise UserError(f"--architecture must be WIDTH,LAYERS,MLP_RATIO (positive integers), got "
-                                f"{architecture!r}")
+            arch = tuple(_positive_ints(architecture, "--architecture", "WIDTH,LAYERS,MLP_RATIO", count=3))
         res = bench_policy(policy, steps=steps, horizon=horizon, architecture=arch)
         print(json.dumps(res) if as_json else "\n".join(f"{k}: {v}" for k, v in res.items()))

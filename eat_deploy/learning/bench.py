@@ -132,7 +132,8 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
             export_step_onnx(model, onnx_path)
         sess = OnnxStep(onnx_path, threads=1)
     with torch.inference_mode():
-        o = torch.from_numpy(obs)[None]
+        o, e1 = torch.from_numpy(obs)[None], torch.from_numpy(emb)
+        e_t = e1[None].expand(1, n, emb.shape[1]) if cfg.emb_dim else None  # e at every step, for the reference
         gc.collect()
         gc.freeze()  # as the controller does before its loop
         for _ in range(rounds):
@@ -141,11 +142,10 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
             ts += t_onnx[warmup:]
             a_t = torch.from_numpy(onnx_acts)[None]
             # reference: the training forward pass over the whole episode, with the actions taken
-            e_t = torch.from_numpy(emb)[None].expand(1, n, emb.shape[1]) if cfg.emb_dim else None
             ref = model(o, a_t, e_t, torch.arange(n)[None]).numpy()[0]
             diff = max(diff, float(np.abs(ref - onnx_acts).max()))
-            ts_rec += _recompute_episode(model, o, a_t, torch.from_numpy(emb))[warmup:]
-        step_acts, ts_step = _torch_step_episode(model, o, a_t, torch.from_numpy(emb))
+            ts_rec += _recompute_episode(model, o, a_t, e1)[warmup:]
+        step_acts, ts_step = _torch_step_episode(model, o, a_t, e1)
         diff_step = float(np.abs(step_acts - ref).max())
         ts_step = ts_step[warmup:]
     p50, p99, mean = _pct(ts)

@@ -19,7 +19,15 @@ def test_quickstart_has_two_one_line_commands():
     assert len(commands) == 2
     assert all("\n" not in c for c in commands)
     assert commands[0].endswith("eat-deploy demo")
-    assert "pytest" in commands[1] and commands[1].startswith("pip install torch==2.13.0")
+    assert "pytest" in commands[1]
+
+
+def test_both_commands_install_from_the_lock_into_a_fresh_venv():
+    for command in quickstart_commands():
+        assert command.startswith("python3 -m venv .venv && . .venv/bin/activate && ")
+        assert "pip install -c requirements.lock " in command
+    assert "torch" not in quickstart_commands()[0]
+    assert "'.[twin]'" in quickstart_commands()[0] and "'.[dev]'" in quickstart_commands()[1]
 
 
 def test_ci_runs_the_readme_test_command():

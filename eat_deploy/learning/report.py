@@ -26,11 +26,9 @@ METHODS = [
     ("eat-ld", "EAT trained on LD (8 shapes)", "ablation"),
     ("eat-ld5k", "EAT trained on LD-5k (8 shapes, 5x data)", "ablation"),
     ("eat-ld10k", "EAT trained on LD-10k (8 shapes, 10x data)", "ablation"),
-    ("eat-large", "EAT before the cut: width 128, 3 blocks, 4x MLP (session 3's bundle; eat is cut from it)",
-     "ablation"),
+    ("eat-large", "EAT before the cut: width 128, 3 blocks, 4x MLP (eat is cut from it)", "ablation"),
     ("eat-small-a", "EAT cut to 2 blocks and a 2x MLP (the other cut tried)", "ablation"),
-    ("transformer-large", "Transformer before the cut: 3 blocks (session 2's bundle; transformer is cut from it)",
-     "ablation"),
+    ("transformer-large", "Transformer before the cut: 3 blocks (transformer is cut from it)", "ablation"),
     ("eat-no-jitter", "EAT without embodiment jitter (the paper's recipe)", "ablation"),
     ("eat-raw-e", "EAT with e not clamped to the trained range (extrapolates)", "ablation"),
     ("eabc-clamped-e", "EABC with e clamped to the trained range", "ablation"),
@@ -68,7 +66,7 @@ def _e_input(name: str, spec: str) -> str | None:
     from eat_deploy.learning.evaluate import embodiment_input_of
     from eat_deploy.policy.base import load_policy
 
-    return embodiment_input_of(load_policy(spec), VARIANTS.get(name, (None, None))[1])
+    return embodiment_input_of(load_policy(spec, backend="torch"), VARIANTS.get(name, (None, None))[1])
 
 
 def _model_sha(spec: str) -> str | None:
@@ -206,8 +204,8 @@ def write_markdown(out: Path, runs: Path, found: dict, results: dict, combined: 
         "Written by `eat-deploy report` "
         f"(`--grid {grid} --trials {trials} --agents {agents}`) on "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}."
-        " Every number below was measured by that command on this repository's 2-core CPU machine; nothing is "
-        "copied from the paper.",
+        " Every number below was measured by that command (for the committed file: on a 2-core x86_64 VM, "
+        "24 GiB, no GPU, Python 3.11); nothing is copied from the paper.",
         "",
         f"Protocol: {grid} ({n_cells} embodiments), {trials} trial(s) x {agents} agent(s) per embodiment, "
         f"first episode of each agent, {seconds:g} s ({int(seconds / 0.02)} policy steps at 50 Hz). "

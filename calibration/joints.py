@@ -11,7 +11,8 @@ Calibration poses (docs/calibration.md):
   Cheetah-Software fold pose (abad 0, hip -1.4, knee 2.7 rad; ``sim_twin.robot.FOLD_POSE``);
 * ``straight``: the robot hangs on the stand, legs straight down (all joints 0).
 
-The offsets file (JSON, ``calibration/data/joint_offsets.json`` by default)::
+The offsets file (JSON; ``calibrate joints`` writes ``./runs/calibrate/joint_offsets.json`` by default,
+:func:`load_offsets` reads it before the bundled ``calibration/data/joint_offsets.json``)::
 
     {"format": "eat-deploy joint offsets", "version": 1, "convention": "offset = q_measured - q_true",
      "joint_order": ["FR_abad", ...], "offsets": [12 rad], "pose": "fold", "reference_q": [12],
@@ -29,12 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration import DATA_DIR, read_json
+from calibration import DATA_DIR, WORK_DIR, find_calibration, read_json
 from sim_twin import robot
 
 FORMAT = "eat-deploy joint offsets"
 VERSION = 1
-DEFAULT_PATH = DATA_DIR / "joint_offsets.json"
+FILE_NAME = "joint_offsets.json"
+#: the bundled offsets (read-only; ``calibrate joints`` writes ./runs/calibrate/joint_offsets.json)
+DEFAULT_PATH = DATA_DIR / FILE_NAME
+#: where ``calibrate joints`` writes by default, below the working directory
+WORK_PATH = WORK_DIR / FILE_NAME
 POSES = {"fold": robot.FOLD_POSE, "straight": np.zeros(robot.NUM_JOINTS)}
 #: the calibration pose must be held this still [rad] (std over the window)
 MAX_STD_RAD = 0.01
@@ -50,11 +55,12 @@ class OffsetError(ValueError):
 
 
 def load_offsets(path: str | Path | None = None) -> np.ndarray:
-    """The 12 offsets [rad] from an offsets file (default: calibration/data/joint_offsets.json;
-    zeros when the default file does not exist).  Also remembered for :func:`apply_offsets`."""
+    """The 12 offsets [rad] from an offsets file.  Default: ``./runs/calibrate/joint_offsets.json``
+    (what ``calibrate joints`` writes), else the bundled ``calibration/data/joint_offsets.json``,
+    else zeros.  Also remembered for :func:`apply_offsets`."""
     global _loaded
-    p = Path(path) if path is not None else DEFAULT_PATH
-    if path is None and not p.exists():
+    p = Path(path) if path is not None else find_calibration(FILE_NAME)
+    if p is None:
         _loaded = np.zeros(robot.NUM_JOINTS)
         return _loaded.copy()
     raw = read_json(p, "joint offsets", OffsetError)

@@ -14,7 +14,7 @@ read (they use the key ``embodiment``)::
      "date": ISO-8601, "operator": NAME, "notes": TEXT, "catalogue": PATH | null}
 
 Rules: the torso value comes from the measured hip-to-hip distance through the torso mapping
-(``calibration/data/torso_mapping.json``) when it was measured, else from the spacer stack
+(``sim_twin/data/torso_mapping.json``) when it was measured, else from the spacer stack
 (``torso_without_spacers`` + the stack's thickness); a tibia value is the measured tube length
 (knee axis to foot-sphere centre; default: the catalogue's ``measured_m``) plus the catalogue's
 ``tibia_mapping.offset_m``.  Without a catalogue every length is entered directly.
@@ -26,12 +26,13 @@ import json
 import time
 from pathlib import Path
 
-from calibration import DATA_DIR, load_torso_mapping, read_json
-from sim_twin.embodiment import Embodiment, EmbodimentError
+from calibration import WORK_DIR, read_json
+from sim_twin.embodiment import Embodiment, EmbodimentError, load_torso_mapping
 
 FORMAT = "eat-deploy morphology record"
 VERSION = 1
-DEFAULT_DIR = DATA_DIR / "morphology"
+#: where records go by default, below the working directory (never the package)
+DEFAULT_DIR = WORK_DIR / "morphology"
 #: a measurement this far from the installed part's nominal value is reported [m]
 WARN_DEVIATION_M = 0.005
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from calibration import DATA_DIR, read_json
+from sim_twin.embodiment import FIELDS
 
 DEFAULT_CATALOGUE = DATA_DIR / "parts_catalogue.json"
 FORMAT = "eat-deploy parts catalogue"
@@ -27,7 +28,7 @@ VERSION = 1
 MAX_MEASURED_DEVIATION = 0.01
 #: lengths are compared at this resolution [m] (0.1 mm)
 RESOLUTION = 1e-4
-SEARCH_KEYS = ("torso", "front_tibia", "hind_tibia")
+SEARCH_KEYS = FIELDS
 _TOP_KEYS = {"format", "version", "description", "tibia_tubes", "torso_spacers", "spacer_stacking",
              "tibia_mapping", "search_ranges"}
 
@@ -244,7 +245,7 @@ def parse_catalogue(raw: object, source: str = "<memory>") -> Catalogue:
         have = ", ".join(f"{o.torso:g}" for o in cat.torso_options())
         raise fail("search_ranges.torso",
                    f"no spacer stack gives a torso in {list(ranges['torso'])} (buildable: {have})")
-    for key in ("front_tibia", "hind_tibia"):
+    for key in SEARCH_KEYS[1:]:  # the two tibias
         if not any(cat.in_range(key, cat.tibia_value(t.nominal_m)) for t in tubes):
             have = ", ".join(f"{cat.tibia_value(t.nominal_m):g}" for t in tubes)
             raise fail(f"search_ranges.{key}", f"no tube gives a tibia in {list(ranges[key])} (tubes: {have})")

@@ -1,7 +1,7 @@
 """Twin identification: fit the twin's actuation to logged joint trajectories.
 
 ``eat-deploy calibrate twin LOG...`` replays the logged commands (``spi_debug_cmd``) through the
-twin (:mod:`eat_deploy.replay.twin_compare`: short segments, each started from the logged joint
+twin (:mod:`sim_twin.log_replay`: short segments, each started from the logged joint
 state) and fits, by nonlinear least squares on the joint-angle error:
 
 ============  ========  ==========================================================  =========
@@ -15,8 +15,11 @@ friction      3         joint dry friction [N m], per joint type                
 torque_limit  3         the torque clamp [N m] (spine / motor), per joint type       17/17/26
 ============  ========  ==========================================================  =========
 
-"Per joint type": one value shared by the four abad (hip, knee) joints.  The latency is found by
-a search over whole controller ticks (the twin cannot represent anything finer), the rest by
+"Per joint type": one value shared by the four abad (hip, knee) joints.  The twin takes a command
+at the first 2 ms controller tick at or after it is due, so a latency acts as the next multiple of
+the tick (5 ms as 6 ms): latency is identified to one tick, a grid value L with the true latency in
+(L - 2 ms, L].  It is found on that grid by a profile (:func:`_search_latency`: each latency compared
+at its own best gains, since a late command and a soft joint look alike), the rest by
 ``scipy.optimize.least_squares`` (trust-region reflective, bounded) with finite differences.  On a
 fixed base (the robot on a stand) the legs do not interact, so the twelve gain columns of the
 Jacobian cost three simulations (``jac_sparsity`` groups them).
@@ -31,19 +34,25 @@ its starting value.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from calibration import WORK_DIR
 from sim_twin import robot
 
 JOINT_TYPES = ("abad", "hip", "knee")
 PARAMETERS = ("latency", "gain", "damping", "friction", "torque_limit")
 MAX_LATENCY_S = 0.02
 TICK = 0.002
+#: where ``calibrate twin`` writes by default, below the working directory
+WORK_PATH = WORK_DIR / "twin_params.json"
 #: upper bound of the fitted clamp: the rotor limit at the joint (18 / 18 / 28 N m)
 TORQUE_UPPER = np.array([18.0, 18.0, 28.0])
+#: a joint type must reach this speed [rad/s] in the passive segments for them to fit its damping and friction
+PASSIVE_MIN_SPEED = 0.2
 
 
 @dataclass
@@ -180,11 +189,12 @@ def simulate_log(path: Path, twin, commands, seconds: float | None = None, t0_us
 
 # --- the fit -----------------------------------------------------------------------------------------
 class _Problem:
-    def __init__(self, trajs, embodiment, base, fit, start: TwinParams):
+    def __init__(self, trajs, embodiment, base, fit, start: TwinParams, only: set[tuple[str, int]] | None = None):
         self.trajs = trajs  # [(traj, segs)]
         self.embodiment = embodiment
         self.base = base
         self.fit = fit
+        self.only = only  # fit just these (name, index) entries of ``fit``; None: all of them
         self.start = start
         self.evaluations = 0
 
@@ -195,7 +205,7 @@ class _Problem:
         for name in ("damping", "friction", "torque_limit"):
             if name in self.fit:
                 out += [(name, i) for i in range(3)]
-        return out
+        return out if self.only is None else [e for e in out if e in self.only]
 
     def to_vector(self, p: TwinParams) -> np.ndarray:
         return np.array([getattr(p, "gain_scale" if n == "gain" else n)[i] for n, i in self.layout()], dtype=float)
@@ -219,7 +229,7 @@ class _Problem:
         return np.array(lo), np.array(hi)
 
     def residual(self, p: TwinParams) -> np.ndarray:
-        from eat_deploy.replay.twin_compare import make_twin, residuals
+        from sim_twin.log_replay import make_twin, residuals
 
         twin = make_twin(p.twin_kwargs(), self.embodiment, self.base)
         self.evaluations += 1
@@ -246,6 +256,16 @@ def _cost(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r**2))) if len(r) else 0.0
 
 
+def _moving_types(trajs) -> list[int]:
+    """Joint types (0 abad, 1 hip, 2 knee) that move in the segments: only those tell their damping and
+    friction (a joint held by its dry friction in a free swing says nothing about its damping)."""
+    speed = np.zeros(12)
+    for traj, segs in trajs:
+        for i0, i1 in segs:
+            speed = np.maximum(speed, np.abs(traj.qd[i0:i1 + 1]).max(axis=0))
+    return [i for i in range(3) if speed[i::3].max() > PASSIVE_MIN_SPEED]
+
+
 def _passive(traj, seg) -> bool:
     """Every command that can be in force during the segment has kp = kd = 0."""
     t0, t1 = traj.t_state[seg[0]], traj.t_state[seg[1]]
@@ -268,19 +288,56 @@ def _fit(prob: _Problem, params: TwinParams, latency: float, max_nfev: int) -> t
     return prob.from_vector(res.x, latency), res
 
 
-def identify(logs: list[Path], embodiment=None, base: str = "fixed", fit: tuple[str, ...] = PARAMETERS,
+def _search_latency(prob: _Problem, params: TwinParams, max_nfev: int, say) -> tuple[float, TwinParams]:
+    """The latency on the tick grid whose cost, with ``prob``'s parameters refitted there, is least.
+
+    Latency trades off against gain and damping (a late command looks like a softer, less damped
+    joint over a step), so latencies are compared each at its own best fit (a profile), never at
+    values fitted for one of them: frozen values favour the latency they were fitted at.  The profile
+    is walked downhill from the start latency, one tick at a time, until both neighbours cost more;
+    each fit starts from the fit it walked from.
+    """
+    last = round(MAX_LATENCY_S / TICK)
+    fitted: dict[int, tuple[float, TwinParams]] = {}
+
+    def at(k: int, start: TwinParams) -> tuple[float, TwinParams]:
+        if k not in fitted:
+            prob.start = start
+            p, res = _fit(prob, start, k * TICK, max_nfev)
+            fitted[k] = (_cost(res.fun) if res is not None else _cost(prob.residual(p)), p)
+        return fitted[k]
+
+    k = int(np.clip(round(params.latency_s / TICK), 0, last))
+    at(k, params)
+    while True:
+        for j in (k - 1, k + 1):
+            if 0 <= j <= last:
+                at(j, fitted[k][1])
+        best = min((j for j in (k - 1, k, k + 1) if j in fitted), key=lambda j: fitted[j][0])
+        if best == k:
+            break
+        k = best
+    say(f"latency search: {k * TICK * 1e3:.0f} ms (profiled rms " + ", ".join(
+        f"{j * TICK * 1e3:.0f} ms {fitted[j][0]:.5f}" for j in sorted(fitted)) + " rad)")
+    return k * TICK, prob.from_vector(prob.to_vector(fitted[k][1]), k * TICK)
+
+
+def identify(logs: Mapping[str, Iterable], embodiment=None, base: str = "fixed", fit: tuple[str, ...] = PARAMETERS,
              start: TwinParams | None = None, segment_s: float = 0.25, max_seconds: float | None = 4.0,
              max_nfev: int = 8, progress=None) -> dict:
     """Fit the twin to the logs in stages; returns the fitted TwinParams, the error before and after.
 
-    1. damping and friction on the passive segments (every command kp = kd = 0), if any;
-    2. latency: alternate a gain-only fit and a search over the latency grid (two rounds) on the
-       first second of the other segments;
-    3. every parameter in ``fit`` on all segments, from there; then the neighbouring latencies
-       are tried once more.
+    ``logs``: each log's events by the log's name (the caller reads the files, e.g. with
+    eat_deploy.replay.reader.scan_log).
+
+    1. damping and friction on the passive segments (every command kp = kd = 0), for the joint
+       types that swing there (a joint held by its friction tells nothing);
+    2. latency: the profile walk on the first second of the other segments, refitting at each
+       latency the gains and the damping and friction stage 1 could not fit;
+    3. every parameter in ``fit`` on all segments, from there; then the neighbouring latencies are
+       profiled over the gains once more, and the fit repeated where one of them is better.
     """
-    from eat_deploy.replay.reader import scan_log
-    from eat_deploy.replay.twin_compare import NoTrajectory, error_report, extract, segments
+    from sim_twin.log_replay import NoTrajectory, error_report, extract, segments
 
     t_wall = time.perf_counter()
     say = progress or (lambda msg: None)
@@ -289,57 +346,54 @@ def identify(logs: list[Path], embodiment=None, base: str = "fixed", fit: tuple[
         raise ValueError(f"unknown parameter(s) to fit: {', '.join(sorted(unknown))} (known: {', '.join(PARAMETERS)})")
     start = start or TwinParams()
     trajs = []
-    for path in logs:
-        traj = extract(scan_log(path).events)
+    for path, events in logs.items():
+        traj = extract(events)
         segs = segments(traj, segment_s, end_s=traj.t_state[0] + max_seconds if max_seconds else None)
         if not segs:
             raise NoTrajectory(f"{path}: no segment with commands and joint state")
         trajs.append((traj, segs))
-    everything = _Problem(trajs, embodiment, base, fit, start)
+    problems: list[_Problem] = []  # every one built here, to count the twin runs
+
+    def problem(subset, names, only=None) -> _Problem:
+        problems.append(_Problem(subset, embodiment, base, names, current, only))
+        return problems[-1]
+
+    current = start
+    everything = problem(trajs, fit)
     before = error_report(everything.residual(start).reshape(-1, 12))
     say(f"start: rms {before['rms_rad']:.5f} rad over {before['samples']} samples")
-    current = start
     latency = start.latency_s
 
-    # 1. passive segments: damping and friction only
+    # 1. passive segments: damping and friction of the joint types that swing there
     passive = [(t, [g for g in segs if _passive(t, g)]) for t, segs in trajs]
     passive = [(t, segs) for t, segs in passive if segs]
     stage1 = tuple(n for n in ("damping", "friction") if n in fit)
-    if passive and stage1:
-        current, _ = _fit(_Problem(passive, embodiment, base, stage1, current), current, latency, 2 * max_nfev)
+    swung = {(n, i) for n in stage1 for i in _moving_types(passive)}
+    if swung:
+        current, _ = _fit(problem(passive, stage1, swung), current, latency, 2 * max_nfev)
         say(f"passive segments: damping {np.round(current.damping, 4).tolist()}, "
             f"friction {np.round(current.friction, 4).tolist()}")
-    # 2. latency, alternating with the gains
+    # 2. latency: walk the grid on the cost profiled over the gains and what stage 1 left open
     active = [(t, [g for g in segs if not _passive(t, g)]) for t, segs in trajs]
     active = [(t, [g for g in segs if t.t_state[g[0]] < t.t_state[segs[0][0]] + 1.0]) for t, segs in active if segs]
+    per_latency = max(2, max_nfev // 2)
     if "latency" in fit and active:
-        grid = [k * TICK for k in range(int(round(MAX_LATENCY_S / TICK)) + 1)]
-        gains_only = ("gain",) if "gain" in fit else ()
-        sub = _Problem(active, embodiment, base, gains_only, current)
-        for _round in range(2):
-            if gains_only:
-                sub.start = current
-                current, _ = _fit(sub, current, latency, max_nfev)
-            costs = {lat: _cost(sub.residual(sub.from_vector(sub.to_vector(current), lat))) for lat in grid}
-            latency = min(costs, key=costs.get)
-            current.latency_s = latency
-            say(f"latency search: {latency * 1e3:.0f} ms (rms {costs[latency]:.5f} rad)")
-    # 3. everything
+        names = tuple(n for n in ("gain", "damping", "friction") if n in fit)
+        open_ = {e for e in _Problem(active, embodiment, base, names, current).layout()
+                 if e[0] == "gain" or e not in swung}
+        latency, current = _search_latency(problem(active, names, open_), current, per_latency, say)
+    # 3. everything; then the neighbouring latencies are profiled over the gains from the fitted values
     result = None
-    for _round in range(2):
+    rounds = 2
+    for r in range(rounds):
         everything.start = current
         current, result = _fit(everything, current, latency, max_nfev)
         say(f"full fit at latency {latency * 1e3:.0f} ms: rms {_cost(result.fun) if result else 0:.6f} rad")
-        if "latency" not in fit:
+        if "latency" not in fit or not active or r == rounds - 1:
             break
-        here = _cost(everything.residual(current))
-        costs = {}
-        for lat in (latency - TICK, latency + TICK):
-            if -1e-12 <= lat <= MAX_LATENCY_S + 1e-12:
-                trial = everything.from_vector(everything.to_vector(current), lat)
-                costs[lat] = _cost(everything.residual(trial))
-        best = min(costs, key=costs.get) if costs else latency
-        if not costs or costs[best] >= here * 0.999:
+        gains = ("gain",) if "gain" in fit else ()
+        best, _ = _search_latency(problem(active, gains), current, per_latency, say)
+        if abs(best - latency) < 1e-12:
             break
         say(f"latency {best * 1e3:.0f} ms fits better; refitting")
         latency = best
@@ -368,7 +422,7 @@ def identify(logs: list[Path], embodiment=None, base: str = "fixed", fit: tuple[
         "logs": [str(p) for p in logs],
         "segments": sum(len(s) for _, s in trajs),
         "segment_s": segment_s,
-        "evaluations": everything.evaluations,
+        "evaluations": sum(p.evaluations for p in problems),
         "wall_s": round(time.perf_counter() - t_wall, 2),
     }
 

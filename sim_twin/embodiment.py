@@ -3,11 +3,14 @@
 Units are metres on the EAT paper's scale:
 
 * ``torso``: the paper's torso length.  The stock Mini Cheetah is 0.30.  It maps to the
-  hip-to-hip distance (abad pivot to abad pivot, stock 0.38 m) through calibration data
-  (``calibration/data/torso_mapping.json``), because that is the physical meaning the
-  torso spacers change.
+  hip-to-hip distance (abad pivot to abad pivot, stock 0.38 m) through the torso mapping
+  (:class:`TorsoMapping`, data ``sim_twin/data/torso_mapping.json``), because that is the
+  physical meaning the torso spacers change.
 * ``front_tibia`` / ``hind_tibia``: knee axis to foot-sphere centre of the front (FR, FL)
   and hind (HR, HL) shanks.  The stock shank is 0.195 m.
+
+The field order (torso, front_tibia, hind_tibia) is :data:`FIELDS` (``Embodiment.FIELDS``), and
+the one range test is :class:`EmbodimentBox`: everything else reads them.
 
 See docs/embodiment.md for the full definition and the validity rules.
 """
@@ -15,17 +18,26 @@ See docs/embodiment.md for the full definition and the validity rules.
 from __future__ import annotations
 
 import itertools
+import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
-from calibration import load_torso_mapping
 from sim_twin import robot
 
+#: THE field order of an embodiment: the policy's e vector, datasets, checkpoints, configs.
+FIELDS = ("torso", "front_tibia", "hind_tibia")
 #: physically meaningful ranges [m]; outside them the model is refused.
 TORSO_RANGE = (0.15, 0.45)
 TIBIA_RANGE = (0.10, 0.35)
+#: slack of a range test [m]: a range stored as float32 (a checkpoint's) still holds its own ends
+RANGE_TOL = 1e-6
+TORSO_MAPPING_FILE = Path(str(resources.files("sim_twin") / "data" / "torso_mapping.json"))
 #: minimum clearance between front- and hind-leg segments in the worst gait pose [m].
 MIN_LEG_CLEARANCE = 0.04
 #: hip swing from the default pose used for the clearance check [rad].
@@ -36,26 +48,97 @@ class EmbodimentError(ValueError):
     """An embodiment that cannot be built or simulated."""
 
 
+@dataclass(frozen=True)
+class TorsoMapping:
+    """Linear map from the paper-scale torso value to the hip-to-hip distance [m].
+
+    A property of the hardware (how much length the torso spacers add), kept as data
+    (``sim_twin/data/torso_mapping.json``) so that a lab that measures otherwise edits a file.
+    """
+
+    torso_reference_m: float
+    hip_to_hip_at_reference_m: float
+    hip_to_hip_per_torso: float
+
+    def hip_to_hip(self, torso: float) -> float:
+        return self.hip_to_hip_at_reference_m + self.hip_to_hip_per_torso * (torso - self.torso_reference_m)
+
+    def torso(self, hip_to_hip: float) -> float:
+        return self.torso_reference_m + (hip_to_hip - self.hip_to_hip_at_reference_m) / self.hip_to_hip_per_torso
+
+
+@cache
+def load_torso_mapping(path: Path | None = None) -> TorsoMapping:
+    """Read ``torso_mapping.json`` (or another file of the same schema)."""
+    raw = json.loads((path or TORSO_MAPPING_FILE).read_text())
+    return TorsoMapping(
+        torso_reference_m=float(raw["torso_reference_m"]),
+        hip_to_hip_at_reference_m=float(raw["hip_to_hip_at_reference_m"]),
+        hip_to_hip_per_torso=float(raw["hip_to_hip_per_torso"]),
+    )
+
+
+@dataclass(frozen=True)
+class EmbodimentBox:
+    """A box of shapes: one [low, high] per field, in :data:`FIELDS` order [m].
+
+    THE range test of the project: the physical range, a policy's training range, the shapes a
+    run may default to.
+    """
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    @classmethod
+    def of(cls, low: Sequence[float], high: Sequence[float]) -> EmbodimentBox:
+        """A box from two length-3 sequences (e.g. a policy's ``embodiment_range()``)."""
+        lo, hi = (tuple(float(v) for v in np.asarray(x, dtype=np.float64).reshape(len(FIELDS))) for x in (low, high))
+        return cls(lo, hi)
+
+    def outside(self, e, tol: float = RANGE_TOL) -> list[tuple[str, float, float, float]]:
+        """(field, value, low, high) of every field of ``e`` outside the box; empty when inside."""
+        return [
+            (name, v, lo, hi)
+            for name, lo, hi in zip(FIELDS, self.low, self.high, strict=True)
+            if not lo - tol <= (v := float(getattr(e, name))) <= hi + tol
+        ]
+
+    def contains(self, e, tol: float = RANGE_TOL) -> bool:
+        return not self.outside(e, tol)
+
+    def clip(self, values: np.ndarray) -> np.ndarray:
+        """``values`` (..., 3) clipped into the box (a policy presents an outside shape as the nearest inside)."""
+        return np.clip(values, np.asarray(self.low, dtype=values.dtype), np.asarray(self.high, dtype=values.dtype))
+
+    def centre(self) -> tuple[float, float, float]:
+        return tuple((lo + hi) / 2 for lo, hi in zip(self.low, self.high, strict=True))
+
+
+#: the physical range; outside it the model is refused.
+PHYSICAL = EmbodimentBox((TORSO_RANGE[0], TIBIA_RANGE[0], TIBIA_RANGE[0]),
+                         (TORSO_RANGE[1], TIBIA_RANGE[1], TIBIA_RANGE[1]))
+
+
 @dataclass(frozen=True, order=True)
 class Embodiment:
     """Mini Cheetah body shape, paper scale, metres (see module docstring)."""
+
+    #: the field order (:data:`FIELDS`)
+    FIELDS: ClassVar[tuple[str, str, str]] = FIELDS
 
     torso: float
     front_tibia: float
     hind_tibia: float
 
     def __post_init__(self) -> None:
-        for name, value, (lo, hi) in (
-            ("torso", self.torso, TORSO_RANGE),
-            ("front_tibia", self.front_tibia, TIBIA_RANGE),
-            ("hind_tibia", self.hind_tibia, TIBIA_RANGE),
-        ):
+        for name in FIELDS:
+            value = getattr(self, name)
             if not np.isfinite(value):
                 raise EmbodimentError(f"{name} must be a finite length in metres, got {value!r}")
-            if not lo <= value <= hi:
-                raise EmbodimentError(
-                    f"{name} = {value:.3f} m is outside the physical range [{lo:.2f}, {hi:.2f}] m"
-                )
+        outside = PHYSICAL.outside(self, tol=0.0)
+        if outside:
+            name, value, lo, hi = outside[0]
+            raise EmbodimentError(f"{name} = {value:.3f} m is outside the physical range [{lo:.2f}, {hi:.2f}] m")
         clearance = leg_clearance(self)
         if clearance < MIN_LEG_CLEARANCE:
             raise EmbodimentError(
@@ -83,16 +166,24 @@ class Embodiment:
         return cls(*(float(v) for v in values))
 
     # --- views --------------------------------------------------------------------------
+    def values(self) -> tuple[float, float, float]:
+        """The values in :data:`FIELDS` order."""
+        return tuple(getattr(self, name) for name in FIELDS)
+
     def as_array(self) -> np.ndarray:
-        """(torso, front_tibia, hind_tibia) as float32, the policy's e vector."""
-        return np.array([self.torso, self.front_tibia, self.hind_tibia], dtype=np.float32)
+        """The values in :data:`FIELDS` order as float32, the policy's e vector."""
+        return np.array(self.values(), dtype=np.float32)
 
     def to_list(self) -> list[float]:
-        return [round(self.torso, 6), round(self.front_tibia, 6), round(self.hind_tibia, 6)]
+        return [round(v, 6) for v in self.values()]
+
+    def within(self, low: Sequence[float], high: Sequence[float], tol: float = RANGE_TOL) -> bool:
+        """Inside the box [low, high] (per field, :class:`EmbodimentBox`)."""
+        return EmbodimentBox.of(low, high).contains(self, tol)
 
     @property
     def hip_to_hip(self) -> float:
-        """Front-to-hind abad pivot distance [m], through the calibration mapping."""
+        """Front-to-hind abad pivot distance [m], through the torso mapping."""
         return load_torso_mapping().hip_to_hip(self.torso)
 
     @property
@@ -107,7 +198,7 @@ class Embodiment:
         return np.stack([robot.FRONT_SIGN * half, robot.SIDE_SIGN * robot.HIP_Y, np.zeros(4)], axis=1)
 
     def __str__(self) -> str:
-        return f"{self.torso:g},{self.front_tibia:g},{self.hind_tibia:g}"
+        return ",".join(f"{v:g}" for v in self.values())
 
 
 def leg_clearance(e: Embodiment) -> float:

@@ -46,7 +46,7 @@ from sim_twin.policy_io import (
 )
 from sim_twin.terrain import FLAT
 
-#: rapid-locomotion Mini Cheetah reward scales (learning-settings.md 1.7); multiplied by dt inside
+#: rapid-locomotion Mini Cheetah reward scales (legged_gym, Rudin et al. 2021); multiplied by dt inside
 REWARD_SCALES = {
     "tracking_lin_vel": 1.0,
     "tracking_ang_vel": 0.5,
@@ -66,8 +66,6 @@ REWARD_SCALES = {
     # horizontal speed of feet in contact, against the shuffling gait (docs/experts.md)
     "feet_slip": 0.0,
 }
-#: URDF joint ranges (abad, hip, knee) [rad], for the dof_pos_limits term
-JOINT_RANGE = np.array([1.6, 2.6, 2.6] * robot.NUM_LEGS)
 #: legged_gym noise scales, per observation block (multiplied by the block's obs scale)
 OBS_NOISE = np.concatenate([np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05),
                             np.full(12, 0.01), np.full(12, 1.5 * 0.05), np.zeros(12)]).astype(np.float32)
@@ -84,6 +82,14 @@ def mean_stand_height(e: Embodiment) -> float:
 def base_height_target(e: Embodiment) -> float:
     """0.29 m for the stock shape, moved by the difference in stand height for others."""
     return STOCK_BASE_HEIGHT + mean_stand_height(e) - mean_stand_height(PAPER_STOCK)
+
+
+def soft_joint_limits(soft: float) -> tuple[np.ndarray, np.ndarray]:
+    """legged_gym's soft joint limits for ``dof_pos_limits``: the mechanical range (sim_twin.robot's
+    joint-limit table, the MJCF joint range) shrunk to the fraction ``soft`` about its middle."""
+    mid = (robot.Q_LOWER + robot.Q_UPPER) / 2
+    half = (robot.Q_UPPER - robot.Q_LOWER) / 2 * soft
+    return mid - half, mid + half
 
 
 @dataclass(frozen=True)
@@ -391,7 +397,7 @@ class LeggedEnv:
 
     # --- rewards ------------------------------------------------------------------------------
     def reward_terms(self, s: dict) -> dict[str, np.ndarray]:
-        """Unscaled legged_gym terms (learning-settings.md 1.7), each (N,)."""
+        """Unscaled legged_gym terms (legged_gym, Rudin et al. 2021), each (N,)."""
         cfg = self.cfg
         v, w, g = s["v_body"], s["omega_body"], s["gravity"]
         cmd = self.command
@@ -411,9 +417,9 @@ class LeggedEnv:
         slip = np.sum((feet_xy - self.last_feet_xy) ** 2, axis=2) / cfg.policy_dt**2
         terms["feet_slip"] = np.sum(np.nan_to_num(slip) * self.contacts, axis=1)
         self.last_feet_xy = feet_xy.copy()
-        lim = cfg.soft_dof_pos_limit * JOINT_RANGE
+        lo, hi = soft_joint_limits(cfg.soft_dof_pos_limit)
         q = s["q"]
-        terms["dof_pos_limits"] = np.sum(np.clip(q - lim, 0, None) + np.clip(-lim - q, 0, None), axis=1)
+        terms["dof_pos_limits"] = np.sum(np.clip(q - hi, 0, None) + np.clip(lo - q, 0, None), axis=1)
         # feet air time: reward (t_air - 0.5) at first contact, only with a moving command
         contact = self.contacts
         filt = contact | self.last_contacts

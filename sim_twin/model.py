@@ -27,6 +27,10 @@ THIGH_RADIUS = 0.015
 SHANK_RADIUS = 0.01
 TRUNK_GEOM = "trunk"
 FOOT_GEOMS = tuple(f"{leg}_foot" for leg in robot.LEGS)
+#: trunk height of the fixed-base model (the robot on a stand) [m]
+STAND_HEIGHT = 1.0
+#: how much heavier the fixed-base model's trunk is (its weight compensated)
+TRUNK_MASS_FACTOR = 1e6
 
 
 def _mirror_y(inertia: np.ndarray, side: float) -> np.ndarray:
@@ -73,7 +77,9 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
         type=mujoco.mjtJoint.mjJNT_HINGE,
         damping=robot.JOINT_DAMPING,
         frictionloss=robot.JOINT_DRY_FRICTION,
+        limited=mujoco.mjtLimited.mjLIMITED_TRUE,
     )
+    lo, hi = robot.Q_LOWER[3 * leg:3 * leg + 3], robot.Q_UPPER[3 * leg:3 * leg + 3]
     # abad rotor: fixed to the trunk, 0.065 m inboard of the pivot (MiniCheetah.h: x 0.125)
     _add_rotor(trunk, f"{name}_abad_rotor", hip_pos + np.array([-front * 0.065, 0.0, 0.0]))
 
@@ -82,7 +88,8 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
     abad.ipos = [0.0, side * robot.ABAD_COM_LEFT[1], 0.0]
     abad.fullinertia = _fullinertia(_mirror_y(robot.ABAD_INERTIA_LEFT, side))
     abad.explicitinertial = True
-    abad.add_joint(name=f"{name}_abad", axis=[1, 0, 0], armature=robot.ARMATURE[3 * leg], **joint_kw)
+    abad.add_joint(name=f"{name}_abad", axis=[1, 0, 0], armature=robot.ARMATURE[3 * leg], range=[lo[0], hi[0]],
+                   **joint_kw)
     _add_rotor(abad, f"{name}_hip_rotor", [0.0, side * robot.HIP_ROTOR_POS[1], 0.0])
 
     thigh = abad.add_body(name=f"{name}_thigh", pos=[0.0, side * robot.ABAD_LINK, 0.0])
@@ -90,7 +97,8 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
     thigh.ipos = [0.0, side * robot.THIGH_COM_LEFT[1], robot.THIGH_COM_LEFT[2]]
     thigh.fullinertia = _fullinertia(_mirror_y(robot.THIGH_INERTIA_LEFT, side))
     thigh.explicitinertial = True
-    thigh.add_joint(name=f"{name}_hip", axis=[0, -1, 0], armature=robot.ARMATURE[3 * leg + 1], **joint_kw)
+    thigh.add_joint(name=f"{name}_hip", axis=[0, -1, 0], armature=robot.ARMATURE[3 * leg + 1],
+                    range=[lo[1], hi[1]], **joint_kw)
     thigh.add_geom(
         name=f"{name}_thigh",
         type=mujoco.mjtGeom.mjGEOM_CAPSULE,
@@ -114,7 +122,7 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
     shank_body.inertia = [ixx * scale**3, ixx * scale**3 + (iyy - ixx) * scale, izz * scale]
     shank_body.explicitinertial = True
     shank_body.add_joint(
-        name=f"{name}_knee", axis=[0, -1, 0], armature=robot.ARMATURE[3 * leg + 2], **joint_kw
+        name=f"{name}_knee", axis=[0, -1, 0], armature=robot.ARMATURE[3 * leg + 2], range=[lo[2], hi[2]], **joint_kw
     )
     shank_body.add_geom(
         name=f"{name}_shank",
@@ -160,11 +168,12 @@ def _add_terrain(spec: mujoco.MjSpec, terrain: Terrain) -> None:
 
 
 def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT,
-               imu: bool = True) -> mujoco.MjSpec:
+               imu: bool = True, fixed_base: bool = False) -> mujoco.MjSpec:
     """The MjSpec of a Mini Cheetah of shape ``e`` on ``terrain`` with physics step ``dt``.
 
     ``imu``: add the IMU sensors (the twin's MicroStrain).  The training environment reads no
     sensor and builds without them: they cost ~20 % of its batched step (docs/performance.md).
+    ``fixed_base``: the robot on a stand (:func:`_hold_on_stand`), the pose of twin identification.
     """
     spec = mujoco.MjSpec()
     spec.modelname = "mini_cheetah"
@@ -213,7 +222,23 @@ def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAU
     spec.add_key(name="default", qpos=qpos.tolist())
     spec.add_key(name="stand", qpos=np.concatenate([[0, 0, stand_height(e, robot.STAND_POSE), 1, 0, 0, 0],
                                                      robot.STAND_POSE]).tolist())
+    if fixed_base:
+        _hold_on_stand(spec, trunk)
     return spec
+
+
+def _hold_on_stand(spec: mujoco.MjSpec, trunk) -> None:
+    """The trunk held ``STAND_HEIGHT`` up and immovable, upright in every keyframe: the robot on a
+    stand, feet clear of the ground.  Immovable means 1e6 times heavier with its weight compensated,
+    not a weld constraint, which is soft and sags."""
+    trunk.pos = [0.0, 0.0, STAND_HEIGHT]
+    for key in spec.keys:
+        q = np.array(key.qpos)
+        q[:7] = [0.0, 0.0, STAND_HEIGHT, 1.0, 0.0, 0.0, 0.0]
+        key.qpos = q.tolist()
+    trunk.mass = trunk.mass * TRUNK_MASS_FACTOR
+    trunk.inertia = [v * TRUNK_MASS_FACTOR for v in trunk.inertia]
+    trunk.gravcomp = 1.0
 
 
 def _add_imu(spec: mujoco.MjSpec, dt: float) -> None:
@@ -236,9 +261,9 @@ def _add_imu(spec: mujoco.MjSpec, dt: float) -> None:
 
 
 def build_model(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT,
-                imu: bool = True) -> mujoco.MjModel:
+                imu: bool = True, fixed_base: bool = False) -> mujoco.MjModel:
     """Compiled model; see :func:`build_spec`."""
-    return build_spec(e, terrain, dt, imu).compile()
+    return build_spec(e, terrain, dt, imu, fixed_base).compile()
 
 
 def total_mass(model: mujoco.MjModel) -> float:

@@ -8,6 +8,8 @@ convention anywhere in the project, so nothing is ever remapped.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 LEGS = ("FR", "FL", "HR", "HL")
@@ -63,14 +65,68 @@ MOTOR_KT = 0.05
 MOTOR_R = 0.173
 BATTERY_V = 24.0
 MOTOR_TAU_MAX = 3.0  # rotor side
-SPINE_TORQUE_LIMIT = np.array([17.0, 17.0, 26.0] * NUM_LEGS)
 JOINT_DAMPING = 0.01
 JOINT_DRY_FRICTION = 0.2
 
+
+# --- joint limits: THE table ------------------------------------------------------------
+@dataclass(frozen=True)
+class JointLimits:
+    """The limits of one joint type (a row of :data:`JOINT_LIMITS`), robot sign convention.
+
+    * ``lower``/``upper`` [rad]: the mechanical range: the MuJoCo joint ``range``
+      (sim_twin.model) and the training env's ``dof_pos_limits`` term (sim_twin.env).
+      From the Mini Cheetah URDF (``mini_cheetah.urdf``: abad +-1.6, hip +-2.6, knee +-2.6),
+      except the knee's upper stop, 2.7: Cheetah-Software's fold pose (``FSM_State_RecoveryStand``
+      ``fold_jpos`` 0, -1.4, 2.7), in which the folded knee rests against its stop (the
+      reference of ``eat-deploy calibrate joints --pose fold``).
+    * ``target_lower``/``target_upper`` [rad]: the safety clamp of every q_des
+      (eat_deploy.control.safety, which gives the reasons), inside the mechanical range:
+      abad +-1.0 (inside the soft stop), hip +-2.6, knee [0.2, 2.7] (never hyper-extended:
+      the knee has no soft stop; 2.7 = the fold pose).
+    * ``soft_stop`` [rad]: beyond +-soft_stop the spine board replaces the PD by a stiff spring
+      (inf: none), and ``torque`` [N m]: the spine board's torque clamp; both Cheetah-Software
+      ``SpineBoard.cpp`` (``q_limit_p`` 1.5 / 5.0 / none, ``kp_softstop`` 100, ``kd_softstop``
+      0.4, ``max_torque`` 17 / 17 / 26).
+
+    The rotor limit (MOTOR_TAU_MAX at the joint, 18 / 18 / 28 N m) belongs to the motor model
+    (sim_twin.actuation).  No joint velocity limit is enforced anywhere: the motor's back-EMF
+    window is what limits speed.
+    """
+
+    lower: float
+    upper: float
+    target_lower: float
+    target_upper: float
+    soft_stop: float
+    torque: float
+
+
+#: THE joint-limit table, one row per joint type; every joint limit in the project is read from it.
+JOINT_LIMITS = {
+    "abad": JointLimits(lower=-1.6, upper=1.6, target_lower=-1.0, target_upper=1.0, soft_stop=1.5, torque=17.0),
+    "hip": JointLimits(lower=-2.6, upper=2.6, target_lower=-2.6, target_upper=2.6, soft_stop=5.0, torque=17.0),
+    "knee": JointLimits(lower=-2.6, upper=2.7, target_lower=0.2, target_upper=2.7, soft_stop=np.inf, torque=26.0),
+}
+
+
+def _per_joint(name: str) -> np.ndarray:
+    """One column of JOINT_LIMITS as a flat 12-vector in robot order."""
+    return np.array([getattr(JOINT_LIMITS[joint], name) for _ in LEGS for joint in JOINTS])
+
+
+#: mechanical range per joint (MJCF joint range, env limit) [rad]
+Q_LOWER = _per_joint("lower")
+Q_UPPER = _per_joint("upper")
+#: safety clamp of the targets per joint [rad]
+TARGET_LOWER = _per_joint("target_lower")
+TARGET_UPPER = _per_joint("target_upper")
 #: spine-board soft stops: |q| beyond these replaces the user PD by a stiff spring (no knee stop).
-SOFT_STOP = np.array([1.5, 5.0, np.inf] * NUM_LEGS)
+SOFT_STOP = _per_joint("soft_stop")
 SOFT_STOP_KP = 100.0
 SOFT_STOP_KD = 0.4
+#: spine-board torque clamp per joint [N m]
+SPINE_TORQUE_LIMIT = _per_joint("torque")
 
 # --- reference poses (robot order) ----------------------------------------------------
 STAND_POSE = np.array([0.0, -0.8, 1.6] * NUM_LEGS)

@@ -106,7 +106,10 @@ class Twin:
         actuator: ActuatorParams = DEFAULT_PARAMS,
         joint_damping: float | np.ndarray | None = None,
         joint_friction: float | np.ndarray | None = None,
+        fixed_base: bool = False,
     ) -> None:
+        """``fixed_base``: the trunk held on a stand, feet clear (sim_twin.model.build_spec)."""
+        self.fixed_base = fixed_base
         self.joint_damping = joint_damping
         self.joint_friction = joint_friction
         self.dt = dt
@@ -122,7 +125,7 @@ class Twin:
 
     # --- model -------------------------------------------------------------------------
     def _build(self) -> None:
-        self.model = build_model(self.embodiment, self.terrain, self.dt)
+        self.model = build_model(self.embodiment, self.terrain, self.dt, fixed_base=self.fixed_base)
         if self.joint_damping is not None:  # identified values (calibration/), else MiniCheetah.h
             self.model.dof_damping[6:] = self.joint_damping
         if self.joint_friction is not None:

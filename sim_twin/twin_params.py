@@ -1,4 +1,4 @@
-"""Twin parameter files: identified values that replace the reference sheet's defaults.
+"""Twin parameter files: identified values that replace the model's nominal defaults.
 
 Written by ``eat-deploy calibrate twin`` and read by ``eat-deploy twin --params FILE``.
 Schema (JSON, every key optional)::

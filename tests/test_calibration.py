@@ -120,6 +120,60 @@ def test_load_offsets_defaults_and_validation(tmp_path):
         load_offsets(bad)
 
 
+# --- where the commands write -------------------------------------------------------------------------------
+def test_calibrate_writes_below_the_working_directory_and_run_reads_it_back(tmp_path, monkeypatch):
+    """Without --out, joints and morphology write ./runs/calibrate/..., never the package's
+    calibration/data; load_offsets() (what `eat-deploy run` uses) then finds the new offsets first."""
+    from calibration import DATA_DIR
+    from calibration.joints import DEFAULT_PATH, load_offsets
+
+    bundled = sorted(p.name for p in DATA_DIR.rglob("*"))
+    shipped = load_offsets(DEFAULT_PATH) if DEFAULT_PATH.is_file() else np.zeros(12)
+    log = tmp_path / "fold.lcmlog"
+    truth = np.linspace(-0.04, 0.04, 12)
+    write_pose_log(log, robot.FOLD_POSE + truth)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    np.testing.assert_array_equal(load_offsets(), shipped)  # nothing calibrated here: the bundled default
+    r = cli("calibrate", "joints", str(log))
+    assert r.exit_code == 0, r.output
+    assert (work / "runs/calibrate/joint_offsets.json").is_file()
+    np.testing.assert_allclose(load_offsets(), truth, atol=3e-4)
+    r = cli("calibrate", "morphology", "--spacers", "none", "--front-tube", "T20", "--hind-tube", "T20",
+            "--no-input", "--json")
+    assert r.exit_code == 0, r.output
+    written = Path(json.loads(r.stdout)["path"])
+    assert not written.is_absolute() and written.parts[:3] == ("runs", "calibrate", "morphology")
+    assert (work / written).is_file()
+    assert sorted(p.name for p in DATA_DIR.rglob("*")) == bundled
+    monkeypatch.chdir(tmp_path)
+    np.testing.assert_array_equal(load_offsets(), shipped)  # another working directory: not found there
+
+
+def test_unwritable_outputs_are_refused_before_any_work(tmp_path):
+    """Each output is checked first: a path below a file, or a folder where a file goes, is one line,
+    exit 2, and the fit (or the log reading) never starts."""
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file, not a folder")
+    not_a_log = tmp_path / "x.lcmlog"
+    not_a_log.write_text("not read: the output is checked first")
+    for args in (("calibrate", "twin", str(not_a_log), "--out", str(blocker / "t.json")),
+                 ("calibrate", "joints", str(not_a_log), "--out", str(tmp_path)),
+                 ("calibrate", "morphology", "--no-input", "--out", str(blocker / "m" / "r.json"))):
+        r = cli(*args)
+        assert r.exit_code != 0 and getattr(r.exception, "exit_code", None) == 2, (args, r.output)
+        assert "cannot write" in str(r.exception), args
+    r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "calibrate", "twin", str(not_a_log), "--out",
+                        str(blocker / "t.json")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot write the twin parameter file" in lines[0] and "is a file" in lines[0]
+
+
 # --- twin identification --------------------------------------------------------------------------------
 TRUTH = dict(latency_s=0.006, gain_scale=np.tile([1.0, 1.1, 1.6], 4) * np.r_[1, 1, 1, 0.95, 1, 1, 1, 1, 1.05, 1, 1, 1],
              damping=np.array([0.03, 0.04, 0.06]), friction=np.array([0.3, 0.25, 0.4]),
@@ -129,7 +183,7 @@ TRUTH = dict(latency_s=0.006, gain_scale=np.tile([1.0, 1.1, 1.6], 4) * np.r_[1, 
 def test_calibrate_twin_recovers_perturbed_parameters(tmp_path):
     """A twin with known perturbed parameters (knee gain x1.6, 6 ms latency, ...) makes the log;
     `calibrate twin` starts from the defaults and must recover them."""
-    from calibration.twin_id import TwinParams, excitation
+    from calibration.twin_id import TICK, TwinParams, excitation
     from sim_twin.twin_params import load_twin_params
 
     truth = TwinParams(**TRUTH)
@@ -146,7 +200,9 @@ def test_calibrate_twin_recovers_perturbed_parameters(tmp_path):
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     p = s["params"]
-    assert p["latency_s"] == pytest.approx(0.006, abs=1e-9)
+    # docs/calibration.md: latency to one controller tick, a grid value L with the true latency in (L - tick, L]
+    assert TRUTH["latency_s"] - 1e-9 <= p["latency_s"] < TRUTH["latency_s"] + TICK - 1e-9
+    assert p["latency_s"] == pytest.approx(round(p["latency_s"] / TICK) * TICK, abs=1e-12)
     np.testing.assert_allclose(p["gain_scale"], TRUTH["gain_scale"], rtol=0.01)
     np.testing.assert_allclose(p["torque_limit"], TRUTH["torque_limit"], rtol=0.01)
     np.testing.assert_allclose(p["friction"], TRUTH["friction"], rtol=0.05)
@@ -155,9 +211,30 @@ def test_calibrate_twin_recovers_perturbed_parameters(tmp_path):
     assert s["not_identified"] == []
     # the file is what `eat-deploy twin --params` loads
     kw = load_twin_params(out)
-    assert kw["latency_s"] == pytest.approx(0.006)
+    assert kw["latency_s"] == pytest.approx(p["latency_s"])
     np.testing.assert_allclose(kw["actuator"].kp_scale[2], 1.6, rtol=0.01)
     assert json.loads(out.read_text())["identification"]["error_after_rms_rad"] == s["error_after"]["rms_rad"]
+
+
+def test_twin_latency_acts_on_the_controller_tick_grid():
+    """Why latency is identified to one tick (docs/calibration.md): the twin takes a command at the first
+    2 ms controller tick at or after it is due, so 4.1, 5 and 6 ms act alike and 4 ms does not."""
+    from sim_twin.log_replay import make_twin
+    from sim_twin.twin import JointCommand
+
+    def response(latency: float) -> np.ndarray:
+        twin = make_twin({"latency_s": latency}, None, "fixed")
+        twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE + 0.3, np.full(12, 20.0), np.full(12, 0.5)))
+        out = []
+        for _ in range(8):
+            twin.step(round(0.002 / twin.dt))
+            out.append(twin.data.qpos[7:].copy())
+        return np.array(out)
+
+    six = response(0.006)
+    np.testing.assert_array_equal(response(0.005), six)
+    np.testing.assert_array_equal(response(0.0041), six)
+    assert np.abs(response(0.004) - six).max() > 1e-3
 
 
 def test_replay_twin_with_the_fitted_file_matches(tmp_path):

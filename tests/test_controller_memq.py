@@ -18,18 +18,13 @@ import pytest
 from eat_deploy.commands.demo import build_in_process
 from eat_deploy.control import safety
 from eat_deploy.control.bench import TwinThread
-from eat_deploy.control.controller import (
-    Controller,
-    ControllerConfig,
-    ExitCode,
-    Mode,
-    StandPolicy,
-    run_realtime,
-    set_realtime_priority,
-)
+from eat_deploy.control.controller import Controller, ControllerConfig, ExitCode, LockstepClock, Mode
+from eat_deploy.control.runners import run_realtime
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
+from eat_deploy.policy.stand import StandPolicy
+from eat_deploy.realtime import set_realtime_priority
 from lcm_types import eat_telemetry_t, gamepad_lcmt, leg_control_data_lcmt, state_estimator_lcmt
 from lcm_types.fast import decode_leg_control_command
 from sim_twin import robot
@@ -276,8 +271,6 @@ def test_embodiment_outside_the_policy_range_is_refused():
 
 def test_no_state_refuses_after_the_wait_timeout():
     lc = lcm.LCM("memq://")
-    from eat_deploy.control.controller import LockstepClock
-
     ctrl = Controller(lc, StandPolicy(), STOCK, ControllerConfig(wait_timeout=0.2, auto_go=True), clock=LockstepClock())
     wire = Wire(lc)
     for _ in range(30):

@@ -146,3 +146,22 @@ def test_train_grid_on_local_ray(tmp_path):
     for r in man["experts"]:
         load_policy(tmp_path / "experts" / r["checkpoint"])
     assert json.loads((tmp_path / "experts" / "manifest.json").read_text())["experts"]
+
+
+def test_train_writes_below_the_working_directory_and_checks_it_first(tmp_path, monkeypatch):
+    """`experts train` writes ./runs/experts/... (or --out), never the bundled registry, and an output
+    it cannot write is one line, exit 2, before any training."""
+    from typer.testing import CliRunner
+
+    from eat_deploy.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").write_text("a file where the runs folder would go")
+    r = CliRunner().invoke(app, ["experts", "train", "--shape", "0.3,0.25,0.25"])
+    assert getattr(r.exception, "exit_code", None) == 2, r.output
+    assert str(r.exception).startswith("cannot write the expert registry to runs/experts/registry:")
+    assert f"{tmp_path / 'runs'} is a file" in str(r.exception)
+    r = CliRunner().invoke(app, ["experts", "train", "--shape", "0.3,0.25,0.25", "--out", str(tmp_path / "reg"),
+                                 "--runs", str(tmp_path / "runs" / "x")])
+    assert getattr(r.exception, "exit_code", None) == 2 and "checkpoints folder" in str(r.exception), r.output
+    assert not (tmp_path / "reg").exists()

@@ -114,7 +114,7 @@ def test_windowed_policy_matches_forward(tmp_path):
     from sim_twin.embodiment import STOCK
 
     m = _model(mode="windowed", horizon=3, dropout=0.0)
-    pol = SequencePolicy(m, {"kind": "eat", "architecture": {"obs_dim": 45}}, "w", backend="torch")
+    pol = SequencePolicy(m, {"kind": "eat", "architecture": {"obs_dim": 45}}, "w")
     pol.reset([STOCK])
     obs, _, _ = _inputs(1, 6)
     acts = [pol.act(obs[0, i:i + 1].numpy()) for i in range(6)]
@@ -139,23 +139,39 @@ def banded_ckpt(tmp_path_factory):
 
 
 def test_onnx_equals_torch(banded_ckpt):
+    """The saved step in ONNX Runtime (numpy cache, one per robot) == the torch ring-buffer step, for 2 robots."""
     from eat_deploy.policy.base import load_policy
+    from eat_deploy.policy.onnx_policy import OnnxSequencePolicy
+    from eat_deploy.policy.sequence import SequencePolicy
     from sim_twin.embodiment import Embodiment
 
     cfg = json.loads((banded_ckpt / "config.json").read_text())
     assert "onnx_sha256" in cfg and (banded_ckpt / "model.onnx").is_file()
-    p_onnx, p_torch = load_policy(banded_ckpt), load_policy(banded_ckpt)
-    p_onnx.backend, p_torch.backend = "onnx", "torch"
-    e = [Embodiment(0.3, 0.2, 0.25)]
-    p_onnx.reset(e)
-    p_torch.reset(e)
-    assert p_onnx._use_onnx and not p_torch._use_onnx
+    p_onnx, p_torch = load_policy(banded_ckpt), load_policy(banded_ckpt, backend="torch")
+    assert isinstance(p_onnx, OnnxSequencePolicy) and isinstance(p_torch, SequencePolicy)
+    e = [Embodiment(0.3, 0.2, 0.25), Embodiment(0.4, 0.3, 0.2)]
     rng = np.random.default_rng(0)
     diff = 0.0
-    for _ in range(40):
-        o = rng.standard_normal((1, 45)).astype(np.float32)
-        diff = max(diff, float(np.abs(p_onnx.act(o) - p_torch.act(o)).max()))
+    for _episode in range(2):  # a second reset starts from an empty cache again
+        p_onnx.reset(e)
+        p_torch.reset(e)
+        for _ in range(40):
+            o = rng.standard_normal((2, 45)).astype(np.float32)
+            diff = max(diff, float(np.abs(p_onnx.act(o) - p_torch.act(o)).max()))
     assert diff <= 1e-5, diff
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(emb_dim=0, horizon=3), dict(horizon=1, n_layer=3, n_head=4)])
+def test_numpy_cache_is_init_cache(kw):
+    """The torch-free runtime's empty cache is GPT.init_cache's: shapes, dtypes and values."""
+    from eat_deploy.policy.onnx_policy import init_cache
+
+    m = _model(**kw)
+    for b in (1, 3):
+        ref = m.init_cache(b)
+        got = init_cache(m.cfg, b)
+        for r, g in zip(ref, got, strict=True):
+            assert g.shape == tuple(r.shape) and g.dtype == r.numpy().dtype and np.array_equal(g, r.numpy())
 
 
 def test_bench_policy_fields(banded_ckpt):

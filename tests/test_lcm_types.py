@@ -20,7 +20,7 @@ from lcm_types.regenerate import generate
 PACKAGE_DIR = Path(lcm_types.__file__).resolve().parent
 NON_GENERATED = {"__init__.py", "fast.py", "regenerate.py"}
 
-# Reference values: docs sheet minicheetah-protocol.md section 2 (lcm-gen 1.5.3 on Cheetah-Software
+# Reference values: docs/protocol.md (lcm-gen 1.5.3 on Cheetah-Software
 # c71c5a1). type: (base hash, fingerprint, encoded bytes incl. the 8-byte fingerprint)
 SHEET_ROBOT = {
     "leg_control_command_lcmt": (0x93BFBC95A989BB67, 0x277F792B531376CF, 488),

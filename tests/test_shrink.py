@@ -88,7 +88,7 @@ def test_train_init_from_records_the_cut_and_resumes(dataset, tmp_path):
     assert len(init["dropped_blocks"]) == 1 and init["mlp_hidden"] == 64
     assert init["from_model_sha256"] == big["model_sha256"]
     assert c["normalization"] == big["normalization"]
-    assert load_policy(small).model.num_params() == init["params"]
+    assert load_policy(small, backend="torch").model.num_params() == init["params"]
     cfg.steps = 40
     res = train(cfg, dataset, small, resume=True, progress=False, log=lambda m: None)
     assert res["steps"] == 40

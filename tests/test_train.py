@@ -46,7 +46,7 @@ def test_checkpoints_load_as_policies(trained):
         cfg = json.loads((path / "config.json").read_text())
         assert cfg["kind"] == model and cfg["obs"]["obs_version"] == 1
         assert set(cfg["normalization"]) >= {"obs_mean", "obs_std", "act_mean", "act_std"}
-        pol = load_policy(path)
+        pol = load_policy(path, backend="torch")
         pol.reset([STOCK, Embodiment(0.2, 0.3, 0.25)])
         a = pol.act(np.zeros((2, 45), np.float32))
         assert a.shape == (2, 12) and np.isfinite(a).all()
@@ -60,7 +60,7 @@ def test_embodiment_outside_the_trained_range_is_clamped_unless_raw(trained, tmp
     for model in ("eat", "eabc"):
         path = trained[model][0]
         assert json.loads((path / "config.json").read_text())["embodiment_input"] == "clamp"
-        lo, hi = load_policy(path).embodiment_range()
+        lo, hi = load_policy(path, backend="torch").embodiment_range()
         outside = Embodiment(0.4, 0.15, 0.3)  # a tibia below anything the synthetic data holds
         assert outside.front_tibia < lo[1]
         nearest = Embodiment(*np.clip(outside.as_array(), lo, hi).tolist())
@@ -70,14 +70,14 @@ def test_embodiment_outside_the_trained_range_is_clamped_unless_raw(trained, tmp
             pol.reset([e])
             return np.stack([pol.act(o[None]) for o in obs])
 
-        pol = load_policy(path)
+        pol = load_policy(path, backend="torch")
         assert np.array_equal(actions(pol, outside), actions(pol, nearest))
         pol.embodiment_input = "raw"
         assert not np.allclose(actions(pol, outside), actions(pol, nearest))
         raw = _copy(path, tmp_path / f"{model}-raw")
         cfg = json.loads((raw / "config.json").read_text())
         (raw / "config.json").write_text(json.dumps({**cfg, "embodiment_input": "raw"}))
-        assert load_policy(raw).embodiment_input == "raw"
+        assert load_policy(raw, backend="torch").embodiment_input == "raw"
         (raw / "config.json").write_text(json.dumps({**cfg, "embodiment_input": "nearest"}))
         with pytest.raises(PolicyError, match="embodiment_input"):
             load_policy(raw)
@@ -118,7 +118,7 @@ def test_bad_checkpoints_are_refused(trained, tmp_path):
     data = (p / "model.safetensors").read_bytes()
     (p / "model.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(PolicyError, match="safetensors"):
-        load_policy(p)
+        load_policy(p, backend="torch")
     # wrong kind
     p = _copy(src, tmp_path / "kind")
     cfg = json.loads((p / "config.json").read_text())
@@ -143,7 +143,7 @@ def test_bad_checkpoints_are_refused(trained, tmp_path):
     cfg["obs"]["obs_version"] = 99
     (p / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(PolicyError, match="layout version"):
-        load_policy(p)
+        load_policy(p, backend="torch")
     # corrupt JSON
     p = _copy(src, tmp_path / "json")
     (p / "config.json").write_text("{not json")
@@ -163,10 +163,10 @@ def test_pickle_is_never_executed(trained, tmp_path, monkeypatch):
         p = _copy(trained[model][0], tmp_path / f"pickle-{model}")
         (p / "model.safetensors").write_bytes(pickle.dumps({"w": _Evil()}))
         with pytest.raises(PolicyError, match="never unpickled"):
-            load_policy(p)
+            load_policy(p, backend="torch")
         torch.save({"w": torch.zeros(2)}, p / "model.safetensors")  # a torch pickle under the right name
         with pytest.raises(PolicyError):
-            load_policy(p)
+            load_policy(p, backend="torch")
     assert not marker.exists()
 
 

@@ -14,7 +14,9 @@ from typing import Annotated
 
 import typer
 
+from calibration import WORK_DIR
 from eat_deploy.errors import UserError
+from eat_deploy.paths import check_writable
 
 calibrate_app = typer.Typer(help="Calibration: morphology records, joint offsets, twin identification.",
                             no_args_is_help=True)
@@ -52,14 +54,15 @@ def morphology(
     notes: Annotated[str, typer.Option(help="Free text kept in the record.")] = "",
     catalogue: Annotated[Path | None, typer.Option(help="Parts catalogue (default calibration/data/"
                                                    "parts_catalogue.json).")] = None,
-    out: Annotated[Path | None, typer.Option(help="Record file (default calibration/data/morphology/"
-                                             "morphology-DATE.json).")] = None,
+    out: Annotated[Path | None, typer.Option(help=f"Record file (default {WORK_DIR}/morphology/"
+                                             "morphology-DATE.json in the working directory).")] = None,
     no_input: Annotated[bool, typer.Option(help="Never prompt: missing values are an error.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the record as JSON.")] = False,
 ) -> None:
     """Record what is installed (parts, measured lengths) and the embodiment it gives."""
-    from calibration.morphology import build_record, load_catalogue_or_none, write_record
+    from calibration.morphology import build_record, default_path, load_catalogue_or_none, write_record
 
+    out = check_writable(out or default_path(), "morphology record")
     console = _console()
     try:
         cat = load_catalogue_or_none(catalogue)
@@ -132,15 +135,16 @@ def joints(
     pose: Annotated[str, typer.Option(help="fold (lying, legs folded: 0, -1.4, 2.7) or straight (hanging, "
                                       "legs straight down: 0, 0, 0).")] = "fold",
     window: Annotated[float, typer.Option(help="Average over the stillest stretch of this many seconds.")] = 1.0,
-    out: Annotated[Path | None, typer.Option(help="Offsets file (default calibration/data/joint_offsets.json).")]
-    = None,
+    out: Annotated[Path | None, typer.Option(help=f"Offsets file (default {WORK_DIR}/joint_offsets.json in the "
+                                             "working directory, where `eat-deploy run` looks first).")] = None,
     operator: Annotated[str, typer.Option(help="Who calibrated.")] = "",
     json_out: Annotated[bool, typer.Option("--json", help="Print the offsets file as JSON.")] = False,
 ) -> None:
     """Joint zero offsets from a log of the robot in its calibration pose."""
-    from calibration.joints import DEFAULT_PATH, OffsetError, describe, measure_offsets, write_offsets
+    from calibration.joints import WORK_PATH, OffsetError, describe, measure_offsets, write_offsets
     from eat_deploy.replay.reader import scan_user_log
 
+    out = check_writable(out or WORK_PATH, "joint offsets")
     console = _console()
     scan = scan_user_log(log)
     if scan.damaged:
@@ -150,7 +154,7 @@ def joints(
         res = measure_offsets(scan.events, pose, window)
     except OffsetError as exc:
         raise UserError(str(exc)) from None
-    path = write_offsets(out or DEFAULT_PATH, res, log=str(log), operator=operator or os.environ.get("USER", ""))
+    path = write_offsets(out, res, log=str(log), operator=operator or os.environ.get("USER", ""))
     if json_out:
         print(Path(path).read_text().strip())
     else:
@@ -183,8 +187,9 @@ def _embodiment(embodiment: str | None, morphology: Path | None):
 @calibrate_app.command("twin")
 def twin(
     logs: Annotated[list[Path], typer.Argument(help="LCM logs with commands (spi_debug_cmd) and joint state.")],
-    out: Annotated[Path, typer.Option(help="Twin parameter file to write (eat-deploy twin --params).")]
-    = Path("calibration/data/twin_params.json"),
+    out: Annotated[Path | None, typer.Option(help=f"Twin parameter file to write, for eat-deploy twin --params "
+                                             f"(default {WORK_DIR}/twin_params.json in the working directory).")]
+    = None,
     base: Annotated[str, typer.Option(help="fixed: robot on a stand, feet clear (the documented procedure); free: "
                                       "on the ground.")] = "fixed",
     fit: Annotated[str, typer.Option(help="Parameters to fit, comma separated.")]
@@ -198,9 +203,9 @@ def twin(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Fit latency, damping, friction, gain scale per joint and torque limit to logged joint trajectories."""
-    from calibration.twin_id import TwinParams, identify, write_params
-    from eat_deploy.replay.reader import NotALogError
-    from eat_deploy.replay.twin_compare import NoTrajectory
+    from calibration.twin_id import WORK_PATH, TwinParams, identify, write_params
+    from eat_deploy.replay.reader import NotALogError, scan_log
+    from sim_twin.log_replay import NoTrajectory
 
     console = _console()
     if base not in ("fixed", "free"):
@@ -208,11 +213,13 @@ def twin(
     for p in logs:
         if not p.exists():
             raise UserError(f"no such log: {p}")
+    out = check_writable(out or WORK_PATH, "twin parameter file")
     names = tuple(s.strip() for s in fit.split(",") if s.strip())
     e = _embodiment(embodiment, morphology)
     start = TwinParams.from_file(params) if params is not None else None
     try:
-        res = identify(list(logs), embodiment=e, base=base, fit=names, start=start, segment_s=segment,
+        events = {str(p): scan_log(p).events for p in logs}
+        res = identify(events, embodiment=e, base=base, fit=names, start=start, segment_s=segment,
                        max_seconds=max_seconds or None, max_nfev=max_nfev,
                        progress=None if json_out else (lambda m: console.print(m)))
     except (NoTrajectory, NotALogError) as exc:

@@ -29,7 +29,7 @@ def collect(experts_dir: Path, shapes_spec: str, trajectories: int, out: Path, *
     from eat_deploy.commands.experts import load_manifest, shape_name
     from eat_deploy.data.dataset import DatasetWriter, Trajectory
     from eat_deploy.policy.base import load_policy
-    from sim_twin.embodiment import parse_grid
+    from sim_twin.embodiment import FIELDS, parse_grid
     from sim_twin.env import EnvConfig, LeggedEnv, Randomization
     from sim_twin.policy_io import FORWARD_COMMAND, OBS_DIM, layout_metadata
 
@@ -55,7 +55,7 @@ def collect(experts_dir: Path, shapes_spec: str, trajectories: int, out: Path, *
         "obs_version": layout_metadata()["obs_version"],
         "dt": cfg.dt, "decimation": cfg.decimation, "policy_dt": cfg.policy_dt,
         "command": FORWARD_COMMAND.tolist(), "shapes": [e.to_list() for e in shapes],
-        "embodiment_order": ["torso", "front_tibia", "hind_tibia"], "expert_ids": ids,
+        "embodiment_order": list(FIELDS), "expert_ids": ids,
         "expert_gates": [by_name[i].get("gate", {}) for i in ids],
         "randomization": {**rand.__dict__, "obs_noise": cfg.obs_noise},
         "env": cfg.to_dict(), "trajectory_steps": cfg.max_episode_length,

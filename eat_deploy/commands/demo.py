@@ -34,7 +34,8 @@ def build_in_process(
     """(loop, controller, server, recorder) for an in-process run; used by ``demo`` and the tests."""
     import lcm
 
-    from eat_deploy.control.controller import Controller, ControllerConfig, InProcessLoop, LockstepClock
+    from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
+    from eat_deploy.control.runners import InProcessLoop
     from eat_deploy.control.state import COMMAND
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
     from sim_twin.server import TwinServer

@@ -1,7 +1,7 @@
 """``eat-deploy experts train|check``: one PPO expert per embodiment, gated on deterministic tests.
 
 Why this shape: a from-scratch expert costs ~2-3 M steps, a warm start from a good neighbour
-~0.1-0.5 M (learning-settings.md, appendix), so one root expert is trained from scratch and every
+~0.1-0.5 M (the paper's appendix), so one root expert is trained from scratch and every
 other shape is warm-started from the nearest finished expert that passed the gait gate.  The
 stopping rule and the parent choice use the gate (distance, falls, per-foot duty, heading
 drift on deterministic 20 s episodes), never training statistics, because three-legged and
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import time
 from pathlib import Path
@@ -25,11 +24,13 @@ import numpy as np
 import typer
 
 from eat_deploy.errors import UserError
+from eat_deploy.paths import EXPERTS_REGISTRY, EXPERTS_RUNS, check_writable
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent
+#: the bundled registry and stock expert: read-only defaults (training writes EXPERTS_REGISTRY, eat_deploy.paths)
 EXPERTS_DIR = PACKAGE_DIR / "policies" / "experts"
 SINGLE_DIR = PACKAGE_DIR / "policies" / "ppo-single"
-RUNS_DIR = Path(os.environ.get("EAT_RUNS_DIR", Path.cwd() / "runs")) / "experts"
+RUNS_DIR = EXPERTS_RUNS
 
 
 def _relative(path) -> str:
@@ -148,14 +149,19 @@ def actor_layers(alg) -> list[tuple[np.ndarray, np.ndarray]]:
 # the gate
 # --------------------------------------------------------------------------------------------
 def evaluate(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float = 20.0, seed: int = 1234,
-             dt: float = 0.005, decimation: int = 4, nthread: int = 1) -> list[dict]:
+             dt: float = 0.005, decimation: int = 4, nthread: int = 1, obs_spec=None) -> list[dict]:
     """Deterministic episodes of each (act_fn, shape) pair in ONE mixed-shape batch.
 
-    ``act_fns[i]`` maps (B, 45) observations to (B, 12) actions.  No observation noise, no
-    domain randomisation; the seeded legged_gym reset distribution.  Returns per-pair metrics.
+    ``act_fns[i]`` maps (B, obs_dim) observations to (B, 12) actions (``obs_spec``: the layout they
+    take, default the experts' 45-D one).  Each step is the controller's, batched: action check (a
+    robot with a bad action is stopped: a fall), PD targets clamped (``control.batched_step``).
+    No observation noise, no domain randomisation; the seeded legged_gym reset distribution.
+    Returns per-pair metrics.
     """
+    from eat_deploy.control.batched_step import ClampedEnv
+    from eat_deploy.control.policy_step import ObsSpec, act_batch
     from sim_twin.embodiment import Embodiment
-    from sim_twin.env import EnvConfig, LeggedEnv, Randomization, yaw_of
+    from sim_twin.env import EnvConfig, Randomization, yaw_of
 
     shapes = [s if isinstance(s, Embodiment) else Embodiment.from_sequence(s) for s in shapes]
     k = len(shapes)
@@ -164,7 +170,7 @@ def evaluate(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float = 20
     # reset would add heading change the policy cannot see or undo)
     cfg = EnvConfig(dt=dt, decimation=decimation, episode_s=seconds, obs_noise=0.0, nthread=nthread,
                     reset_base_vel=0.0)
-    env = LeggedEnv(emb, cfg=cfg, rand=Randomization.off(), seed=seed)
+    env = ClampedEnv(emb, obs_spec or ObsSpec(), cfg=cfg, rand=Randomization.off(), seed=seed)
     n, steps = env.num_envs, env.max_episode_length
     obs = env.reset()
     alive = np.ones(n, dtype=bool)
@@ -177,11 +183,13 @@ def evaluate(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float = 20
     yaw0 = yaw_of(env.qpos[:, 3:7])
     groups = [slice(i * episodes, (i + 1) * episodes) for i in range(k)]
     actions = np.zeros((n, 12), dtype=np.float32)
+    bad = np.zeros(n, dtype=bool)
     for _ in range(steps):
         for g, fn in zip(groups, act_fns, strict=True):
-            actions[g] = fn(obs[g])
+            actions[g], bad[g] = act_batch(fn, obs[g])
         pos, quat = env.qpos[:, :3].copy(), env.qpos[:, 3:7].copy()
         obs, rew, term, to, info = env.step(actions)
+        term = term | bad
         ret += rew * alive
         stance += env.contacts * alive[:, None]
         alive_steps += alive
@@ -448,10 +456,10 @@ class _RayPool:
         pass
 
 
-def train_grid(shapes, out_dir: Path = EXPERTS_DIR, run_dir: Path = RUNS_DIR, workers: int = 2,
+def train_grid(shapes, out_dir: Path = EXPERTS_REGISTRY, run_dir: Path = RUNS_DIR, workers: int = 2,
                resume: bool = False, ray_address: str | None = None, job_overrides: dict | None = None,
                grid_name: str = "custom", status_file: Path | None = None, progress=None,
-               single_dir: Path | None = SINGLE_DIR, retry_failed: bool = False,
+               single_dir: Path | None = None, retry_failed: bool = False,
                refine: list | None = None, refine_steps: int = 300_000, refine_margin: float = 1.05,
                retry_shapes: list | None = None) -> dict:
     """Train every shape: root from scratch (raced over ``workers`` seeds), the rest warm-started."""
@@ -701,8 +709,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         workers: int = typer.Option(2, help="parallel single-threaded trainings"),
         resume: bool = typer.Option(False, help="continue from manifest.json and run checkpoints"),
         ray: str = typer.Option(None, "--ray", help="Ray cluster address: run the jobs there"),
-        out: Path = typer.Option(EXPERTS_DIR, help="expert registry folder"),
+        out: Path = typer.Option(EXPERTS_REGISTRY, help="expert registry folder to write (manifest.json and one "
+                                 "folder per expert)"),
         runs: Path = typer.Option(RUNS_DIR, help="checkpoints and logs"),
+        single_out: Path = typer.Option(None, "--single-out", help="also copy the stock shape's expert here (as "
+                                        "the bundled ppo-single policy)"),
         max_steps: int = typer.Option(1_500_000, help="step cap per warm-started expert"),
         root_max_steps: int = typer.Option(10_000_000, help="step cap for the from-scratch root"),
         overwrite: bool = typer.Option(False, help="start over although OUT already holds experts"),
@@ -718,6 +729,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         from sim_twin.embodiment import Embodiment, parse_grid
 
+        for path, what in ((out, "expert registry"), (runs, "checkpoints folder"), (single_out, "stock expert")):
+            if path is not None:
+                check_writable(path, what, folder=True)
         if not resume and not overwrite and load_manifest(out)["experts"]:
             raise UserError(f"{out} already holds {len(load_manifest(out)['experts'])} experts: "
                             "--resume continues, --overwrite starts over")
@@ -734,7 +748,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         man = train_grid(shapes, out, runs, workers, resume, ray,
                          {"child_max_steps": max_steps, "root_max_steps": root_max_steps},
-                         grid_name=grid if not shape else "custom", progress=progress,
+                         grid_name=grid if not shape else "custom", progress=progress, single_dir=single_out,
                          retry_failed=retry_failed, refine=[Embodiment.parse(r) for r in refine or []],
                          retry_shapes=[Embodiment.parse(r) for r in retry or []])
         npass = sum(r["pass"] for r in man["experts"])

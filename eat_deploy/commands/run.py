@@ -27,7 +27,6 @@ STAND = "stand"
 # --- shared with `eat-deploy demo` ----------------------------------------------------------------
 def resolve_policy(name: str | None, allow_stand_fallback: bool):
     """A policy object for a name, a path, ``stand``, or (None) the first bundled default."""
-    from eat_deploy.control.controller import StandPolicy
     from eat_deploy.policy.base import bundled_names, load_policy
 
     if name is None:
@@ -36,20 +35,18 @@ def resolve_policy(name: str | None, allow_stand_fallback: bool):
             if candidate in bundled:
                 return load_policy(candidate)
         if allow_stand_fallback:
-            return StandPolicy()
+            return load_policy(STAND)
         raise UserError(
             f"no walking policy is bundled yet (looked for {', '.join(DEFAULT_POLICIES)}); pass --policy NAME|PATH, "
             f"or --policy {STAND} to stand up and hold the default pose"
         )
-    if name == STAND:
-        return StandPolicy()
     return load_policy(name)
 
 
 def resolve_embodiment(embodiment: str | None, morphology: Path | None, policy, required: bool):
     """The embodiment from --embodiment or --morphology (exactly one), else the policy's own shape."""
     from eat_deploy.control.morphology import load_morphology
-    from sim_twin.embodiment import PAPER_STOCK, STOCK, Embodiment, EmbodimentError
+    from sim_twin.embodiment import PAPER_STOCK, STOCK, Embodiment, EmbodimentBox, EmbodimentError
 
     if embodiment is not None and morphology is not None:
         raise UserError("give either --embodiment or --morphology, not both")
@@ -67,13 +64,11 @@ def resolve_embodiment(embodiment: str | None, morphology: Path | None, policy, 
         return Embodiment.from_sequence(trained)
     rng = policy.embodiment_range() if hasattr(policy, "embodiment_range") else None
     if rng is not None:
-        import numpy as np
-
-        lo, hi = (np.asarray(v, dtype=float) for v in rng)
+        box = EmbodimentBox.of(*rng)
         for shape in (STOCK, PAPER_STOCK):  # the robot's own shape, else the paper's stock shape
-            if np.all(lo - 1e-6 <= shape.as_array()) and np.all(shape.as_array() <= hi + 1e-6):
+            if box.contains(shape):
                 return shape
-        return Embodiment.from_sequence(((lo + hi) / 2).tolist())
+        return Embodiment.from_sequence(box.centre())
     return STOCK
 
 
@@ -188,8 +183,9 @@ def run(
     rt_priority: Annotated[
         int,
         typer.Option(
-            help="Run the control loop at SCHED_FIFO priority N (1-99; needs "
-            "root or CAP_SYS_NICE). 0: normal scheduling."
+            min=0, max=99,
+            help="Run the control loop at SCHED_FIFO priority N (1-99; needs an rtprio limit or CAP_SYS_NICE, "
+            "docs/robot.md#real-time-priority); refused: exit 2 before anything is sent. 0: normal scheduling."
         ),
     ] = 0,
     joint_offsets: Annotated[
@@ -203,18 +199,12 @@ def run(
 
     from rich.console import Console
 
-    from eat_deploy.control.controller import (
-        Controller,
-        ControllerConfig,
-        ExitCode,
-        LockstepClock,
-        run_lockstep,
-        run_realtime,
-        set_realtime_priority,
-    )
+    from eat_deploy.control.controller import Controller, ControllerConfig, ExitCode, LockstepClock
     from eat_deploy.control.dashboard import Dashboard
+    from eat_deploy.control.runners import run_lockstep, run_realtime
     from eat_deploy.control.state import COMMAND
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
+    from eat_deploy.realtime import refused_priority_line, set_realtime_priority
 
     if seconds is not None and seconds <= 0:
         raise UserError("--seconds must be positive")
@@ -224,6 +214,9 @@ def run(
     warning = trained_shape_warning(pol, e)
     if warning:
         console.print(f"[yellow]{warning}[/]")
+    problem = set_realtime_priority(rt_priority)  # asked for and refused: stop before anything is opened or sent
+    if problem:
+        raise UserError(f"{refused_priority_line(problem)}; or --rt-priority 0 for normal scheduling")
     lc, url = open_lcm(lcm_url)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
     from calibration.joints import OffsetError, describe, load_offsets
@@ -246,9 +239,6 @@ def run(
             + (", lock-step" if lockstep else "")
         )
         console.print(describe(offsets))
-    problem = set_realtime_priority(rt_priority)
-    if problem:
-        console.print(f"[yellow]warning: {problem}; running at normal priority[/]")
     show = not (quiet or json_out) and console.is_terminal
     dash = Dashboard(console) if show else None
     try:
@@ -303,8 +293,11 @@ def bench_loop(
         raise UserError("--seconds must be positive")
     pol = resolve_policy(policy, allow_stand_fallback=True)
     result = measure_loop(seconds, pol, rt_priority=rt_priority)
-    if result.get("rt_priority_error"):  # not permitted: measured at normal priority
-        print(f"warning: {result['rt_priority_error']}", file=sys.stderr)
+    if result.get("rt_priority_error"):  # not permitted: measured at normal priority (the JSON says so)
+        from eat_deploy.realtime import refused_priority_line
+
+        print(f"warning: {refused_priority_line(result['rt_priority_error'])}; measured at normal priority",
+              file=sys.stderr)
     if json_out:
         print(json.dumps(result), flush=True)
     else:

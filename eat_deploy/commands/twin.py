@@ -46,11 +46,14 @@ def twin(
     record: Annotated[Path | None, typer.Option(help="Write every message in and out to this LCM log.")] = None,
     viewer: Annotated[bool, typer.Option(help="Open the MuJoCo viewer (needs a display).")] = False,
     quiet: Annotated[bool, typer.Option(help="No status line.")] = False,
-    rt_priority: Annotated[int, typer.Option(help="SCHED_FIFO priority 1-99 (root or CAP_SYS_NICE); 0: normal. "
-                                             "Keeps the 2 ms publishing steady on a loaded computer.")] = 0,
+    rt_priority: Annotated[int, typer.Option(min=0, max=99, help="SCHED_FIFO priority 1-99 (an rtprio limit or "
+                                             "CAP_SYS_NICE, docs/robot.md#real-time-priority); refused: a warning "
+                                             "and normal priority. 0: normal. Keeps the 2 ms publishing steady on a "
+                                             "loaded computer.")] = 0,
 ) -> None:
     """Run the MuJoCo twin behind the Mini Cheetah's LCM channels (headless by default)."""
     from rich.console import Console
+    from rich.markup import escape
 
     from sim_twin.server import TwinServer, lcm_instance
     from sim_twin.terrain import Terrain
@@ -72,11 +75,12 @@ def twin(
     lc = lcm_instance(url)
     server = TwinServer(sim, lc, record=record)
     console = Console(stderr=True, highlight=False)
-    from eat_deploy.realtime import set_realtime_priority
+    from eat_deploy.realtime import refused_priority_line, set_realtime_priority
 
-    problem = set_realtime_priority(rt_priority)
+    problem = set_realtime_priority(rt_priority)  # the twin is a rehearsal tool: warn, keep going
     if problem:
-        console.print(f"[yellow]warning: {problem}; running at normal priority[/]")
+        console.print(f"[yellow]warning: {escape(refused_priority_line(problem))}; running at normal priority[/]",
+                      soft_wrap=True)
     pacing = "lockstep" if lockstep else ("realtime" if realtime else "free")
     if not quiet:
         console.print(f"twin: embodiment {e}, terrain {terrain}, {pacing}, dt {sim.dt:g} s, "

@@ -24,8 +24,10 @@ import time
 
 import lcm
 
-from eat_deploy.control.controller import Controller, ControllerConfig, run_realtime, set_realtime_priority
+from eat_deploy.control.controller import Controller, ControllerConfig
+from eat_deploy.control.runners import run_realtime
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
+from eat_deploy.realtime import set_realtime_priority
 from sim_twin import lcm_io
 from sim_twin.embodiment import STOCK, Embodiment
 
@@ -72,9 +74,9 @@ def measure_loop(
 
     ``rt_priority`` > 0 puts the controller thread (only) on SCHED_FIFO, as ``run --rt-priority``.
     """
-    from eat_deploy.control.controller import StandPolicy
+    from eat_deploy.policy.base import load_policy
 
-    policy = policy or StandPolicy()
+    policy = policy or load_policy("stand")
     e = embodiment or Embodiment.from_sequence(getattr(policy, "config", {}).get("embodiment", STOCK.to_list()))
     lc_twin, lc_ctrl = lcm.LCM("memq://"), lcm.LCM("memq://")
     for ch in (LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS):

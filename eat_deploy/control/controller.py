@@ -1,57 +1,48 @@
 """The onboard controller: wait, stand up, wait for go, run the policy at 50 Hz, end in damping.
 
-The sequence (one :class:`Controller`, driven one step at a time by a runner):
+The sequence (one :class:`Controller`, driven one step at a time by a runner,
+:mod:`eat_deploy.control.runners`):
 
 1. **waiting**: nothing is sent until fresh ``leg_control_data`` *and* ``state_estimator``
    arrive; no fresh state within ``wait_timeout`` -> refuse (exit 3).  A tilted robot
    (|roll| or |pitch| >= 0.5 rad) is refused too (exit 3).
 2. **standing up**: a minimum-jerk interpolation from the measured pose to the default
-   stand pose (``sim_twin.robot.DEFAULT_POSE``) at kp 20, kd 0.5, taking at least
+   stand pose (``sim_twin.robot.DEFAULT_POSE``) at the stand gains, taking at least
    ``stand_min_s`` and at most ``stand_rate`` rad/s on average per joint.
 3. **ready**: hold the stand until the operator's go (Enter, gamepad A/Start, or ``--yes``).
-4. **policy**: every 20 ms: observation (``build_observation``), policy, action check,
-   ``action_to_q_des``, clamp, publish on ``spi_debug_cmd``.  ``--seconds N`` counts time
-   in this phase only.
+4. **policy**: every 20 ms the one policy step (:mod:`eat_deploy.control.policy_step`:
+   observation, policy, action check, PD targets, clamp), published on ``spi_debug_cmd``.
+   ``--seconds N`` counts time in this phase only.
 5. **damping**: kp 0, kd 1.0 for ``damping_s``, then **stopped**.  Every safety event, the
    end of ``--seconds``, a gamepad stop (B/Back) and Ctrl-C all end here.
 
 Through phases 2-4 every step checks staleness (50 ms) and tilt; between steps the runner
-calls :meth:`Controller.watchdog` at the instant the state would become stale, so a dead
-sender is answered with damping ~50 ms after its last message, not at the next step.  The
-sender never goes silent without damping: the stock robot holds the last command forever.
-
-Runners: :func:`run_realtime` (own monotonic 50 Hz clock, phase-locked to the state stream
-with a bounded slew), :func:`run_lockstep` (one step per ``eat_twin_status`` turn signal of
-a ``--lockstep`` twin) and :class:`InProcessLoop` (``eat-deploy demo`` and tests: a
-``TwinServer`` on the same ``memq://`` instance, alternating ``advance(0.02)`` and a step).
+calls :meth:`Controller.watchdog` at the instant the state would become stale.  The sender
+never goes silent without damping: the stock robot holds the last command forever.
 """
 
 from __future__ import annotations
 
 import collections
 import enum
-import gc
-import math
-import os
-import select
-import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import lcm
 import numpy as np
 
 from calibration.joints import command_offsets
-from eat_deploy.control import safety
+from eat_deploy.control import policy_step, safety
+from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS, StateStore
+from eat_deploy.control.state import COMMAND, StateStore
+from eat_deploy.control.summary import EventRecord, Stats, run_summary
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
-from eat_deploy.realtime import set_realtime_priority  # noqa: F401  (re-exported for run)
+from eat_deploy.policy.base import PolicyError
 from lcm_types.fast import encode_leg_control_command
-from sim_twin import lcm_io, robot
+from sim_twin import robot
 from sim_twin.embodiment import Embodiment
-from sim_twin.policy_io import FORWARD_COMMAND, OBS_DIM, action_to_q_des, build_observation, projected_gravity
 
 PERIOD_S = 0.02
 #: a step whose command goes out more than half a period late is a deadline miss
@@ -93,24 +84,6 @@ _EVENT_EXIT = {
 }
 
 
-class StandPolicy:
-    """The built-in ``stand`` policy: zero action, i.e. hold the default pose."""
-
-    name = "stand"
-
-    def __init__(self) -> None:
-        self.config = {"kind": "stand", "obs_dim": OBS_DIM}
-
-    def reset(self, embodiments: list[Embodiment]) -> None:
-        pass
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return np.zeros((obs.shape[0], robot.NUM_JOINTS), dtype=np.float32)
-
-    def embodiment_range(self):
-        return None
-
-
 @dataclass
 class ControllerConfig:
     period: float = PERIOD_S
@@ -131,58 +104,6 @@ class ControllerConfig:
     inference_limit_s: float | None = safety.INFERENCE_LIMIT_S
     #: joint zero offsets [rad] from ``eat-deploy calibrate joints`` (measured - true); None: zeros
     joint_offsets: np.ndarray | None = None
-
-
-@dataclass
-class EventRecord:
-    code: int
-    name: str
-    detail: str
-    mode: str
-    t: float  # controller time [s] since start
-
-    def as_dict(self) -> dict:
-        return {
-            "code": self.code,
-            "name": self.name,
-            "detail": self.detail,
-            "mode": self.mode,
-            "t": round(self.t, 4),
-        }
-
-
-@dataclass
-class Stats:
-    policy_steps: int = 0
-    steps: int = 0
-    deadline_misses: int = 0
-    skipped_periods: int = 0
-    clamped_steps: int = 0
-    inference_ms: list[float] = field(default_factory=list)
-    state_to_command_ms: list[float] = field(default_factory=list)
-    lateness_ms: list[float] = field(default_factory=list)
-    period_ms: list[float] = field(default_factory=list)
-    wake_ms: list[float] = field(default_factory=list)
-    policy_wall: list[float] = field(default_factory=list)
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    return round(float(np.percentile(values, q)), 4) if values else None
-
-
-def policy_obs_dim(policy) -> int:
-    """45, or 48 for a policy that also takes the velocity command block."""
-    cfg = getattr(policy, "config", None) or {}
-    candidates = (
-        getattr(policy, "obs_dim", None),
-        (cfg.get("obs") or {}).get("obs_dim"),
-        (cfg.get("architecture") or {}).get("obs_dim"),
-        cfg.get("obs_dim"),
-    )
-    for value in candidates:
-        if value is not None:
-            return int(value)
-    return OBS_DIM
 
 
 def min_jerk(s: float) -> float:
@@ -209,7 +130,8 @@ class Controller:
         self.config = config or ControllerConfig()
         self.clock = clock
         self.recorder = recorder
-        self._log = log or (lambda msg: None)
+        #: where the controller says what it does (one line per message)
+        self.log = log or (lambda msg: None)
         self.state = StateStore(lc, clock, joint_offsets=self.config.joint_offsets)
         #: our own spi_debug_cmd messages come back (memq, udpm loopback); anything else is a second sender
         self._sent: collections.deque[bytes] = collections.deque(maxlen=256)
@@ -226,8 +148,6 @@ class Controller:
         self.twin_embodiment_mismatch: list[float] | None = None
         self._shape_checked = False
         self.fell = False
-        obs_dim = policy_obs_dim(policy)
-        self._command = FORWARD_COMMAND if obs_dim == OBS_DIM + 3 else None
         self._t0: float | None = None
         self._stand_q0 = robot.DEFAULT_POSE.copy()
         self._stand_t0 = 0.0
@@ -245,22 +165,31 @@ class Controller:
         self._distance_final: float | None = None
         self._last_tick_wall: float | None = None
         self._interrupt = False
-        self._check_embodiment()
+        self.obs_spec = self._read_obs_spec()
+        if not self.done:
+            self._check_embodiment()
         if not self.done:
             self._warm_up()
 
     def _warm_up(self, calls: int = 3) -> None:
         """A few policy calls before anything is sent: lazy set-up (ONNX sessions, torch kernels) happens
         now, not in the first 20 ms step, where it would trip the inference limit.  reset() at the go."""
-        obs_dim = OBS_DIM + (3 if self._command is not None else 0)
         try:
             self.policy.reset([self.embodiment])
             for _ in range(calls):
-                self.policy.act(np.zeros((1, obs_dim), dtype=np.float32))
+                self.policy.act(self.obs_spec.zeros(1))
         except Exception as exc:  # a policy that cannot even run on zeros: refuse before moving anything
-            self._refuse(f"policy {self.telemetry.policy!r} failed its warm-up call: {type(exc).__name__}: {exc}")
+            self.refuse(f"policy {self.telemetry.policy!r} failed its warm-up call: {type(exc).__name__}: {exc}")
 
     # --- set-up -------------------------------------------------------------------------------------
+    def _read_obs_spec(self) -> ObsSpec:
+        """What the policy observes (its config); a layout the builder cannot make is refused."""
+        try:
+            return ObsSpec.of(self.policy)
+        except PolicyError as exc:
+            self.refuse(f"policy {self.telemetry.policy!r}: {exc}")
+            return ObsSpec()
+
     def _check_embodiment(self) -> None:
         rng = self.policy.embodiment_range() if hasattr(self.policy, "embodiment_range") else None
         problem = safety.check_embodiment(self.embodiment, rng, allow_extrapolation=False)
@@ -270,9 +199,9 @@ class Controller:
             self.extrapolating = True
             clamped = getattr(self.policy, "embodiment_input", "") == "clamp"
             seen = "the policy sees the nearest trained shape" if clamped else "the policy sees it as it is"
-            self._log(f"warning: {problem.split(' (pass')[0]}; running anyway (--allow-extrapolation), {seen}")
+            self.log(f"warning: {problem.split(' (pass')[0]}; running anyway (--allow-extrapolation), {seen}")
             return
-        self._refuse(problem)
+        self.refuse(problem)
 
     def close(self) -> None:
         self.state.close()
@@ -286,7 +215,7 @@ class Controller:
         except ValueError:
             self.foreign_commands += 1
             if self.foreign_commands == 1:
-                self._log(f"warning: another process publishes {COMMAND} (the robot obeys whichever came last)")
+                self.log(f"warning: another process publishes {COMMAND} (the robot obeys whichever came last)")
 
     # --- external requests --------------------------------------------------------------------------
     @property
@@ -305,6 +234,10 @@ class Controller:
     def interrupt(self) -> None:
         """Ctrl-C: safe to call from a signal handler; acted on at the next step or wake-up."""
         self._interrupt = True
+
+    @property
+    def interrupted(self) -> bool:
+        return self._interrupt
 
     def elapsed(self, now: float) -> float:
         return 0.0 if self._t0 is None else now - self._t0
@@ -370,7 +303,7 @@ class Controller:
             self._publish_pd(q_des, now)
             if s >= 1.0 - 1e-9:
                 self.mode = Mode.READY
-                self._log(
+                self.log(
                     "standing; "
                     + (
                         "starting the policy (--yes)"
@@ -389,20 +322,20 @@ class Controller:
 
     def _step_waiting(self, now: float, fresh: safety.Check) -> None:
         if self.foreign_commands:
-            self._refuse(
+            self.refuse(
                 f"another process is already publishing {COMMAND} ({self.foreign_commands} messages); "
                 "stop it first (GUI debug panel, a second eat-deploy run); nothing was sent",
             )
             return
         if not fresh.ok:
             if self.elapsed(now) > self.config.wait_timeout:
-                self._refuse(f"no fresh state within {self.config.wait_timeout:g} s: {fresh.detail}", now)
+                self.refuse(f"no fresh state within {self.config.wait_timeout:g} s: {fresh.detail}", now)
             else:
                 self.telemetry.send(mode=Mode.WAITING)
             return
         tilt = safety.check_tilt(self.state.estimate.rpy)
         if not tilt.ok:
-            self._refuse(f"refusing to start: {tilt.detail}", now)
+            self.refuse(f"refusing to start: {tilt.detail}", now)
             return
         q0 = np.clip(self.state.leg.q, safety.JOINT_LOWER, safety.JOINT_UPPER)
         self._stand_q0 = q0
@@ -411,7 +344,7 @@ class Controller:
         dist = float(np.max(np.abs(robot.DEFAULT_POSE - q0)))
         self._stand_T = max(self.config.stand_min_s, dist / self.config.stand_rate)
         self.mode = Mode.STANDING_UP
-        self._log(f"fresh state; standing up over {self._stand_T:.1f} s")
+        self.log(f"fresh state; standing up over {self._stand_T:.1f} s")
 
     def _start_policy(self, now: float) -> None:
         self.policy.reset([self.embodiment])
@@ -420,7 +353,7 @@ class Controller:
         self._p0 = self.state.estimate.p.copy()
         self._kp, self._kd = safety.policy_gains()
         self.mode = Mode.POLICY
-        self._log(
+        self.log(
             f"policy {self.telemetry.policy!r} running"
             + (f" for {self.config.seconds:g} s" if self.config.seconds else "")
         )
@@ -431,45 +364,24 @@ class Controller:
             self._stop(ExitCode.OK, f"completed {self.config.seconds:g} s", now)
             return
         leg, est = self.state.leg, self.state.estimate
-        t_inf = time.perf_counter()
-        obs = build_observation(
-            est.v_body,
-            est.omega_body,
-            projected_gravity(est.quat),
-            leg.q,
-            leg.qd,
-            self._last_action,
-            self._command,
-        )
-        try:
-            raw = self.policy.act(obs[None, :])
-            action = np.asarray(raw, dtype=np.float32).reshape(-1)
-        except Exception as exc:  # a crashing policy is a bad action, not a crash without damping
-            return self.trip(
-                safety.Check(SafetyEvent.NON_FINITE, f"policy raised {type(exc).__name__}: {exc}"),
-                now,
-                exit_code=ExitCode.BAD_ACTION,
-            )
-        inference_ms = (time.perf_counter() - t_inf) * 1e3
+        obs = self.obs_spec.observe(est.v_body, est.omega_body, est.quat, leg.q, leg.qd, self._last_action)
+        r = policy_step.step(self.policy, obs, self._q_des)
+        if r.action is None:  # a crashing policy is a bad action, not a crash without damping
+            return self.trip(r.check, now, exit_code=ExitCode.BAD_ACTION)
+        inference_ms = r.inference_s * 1e3
         self._last_obs = obs
         self.stats.inference_ms.append(inference_ms)
-        check = safety.check_inference_time(inference_ms / 1e3, self.config.inference_limit_s)
+        check = safety.check_inference_time(r.inference_s, self.config.inference_limit_s)
         if not check.ok:
-            return self.trip(check, now, action=action)
-        check = safety.check_action(action)
-        if not check.ok:
-            return self.trip(check, now, action=action, exit_code=ExitCode.BAD_ACTION)
-        q_des = action_to_q_des(action.astype(np.float64))
-        check = safety.check_finite("q_des", q_des)
-        if not check.ok:
-            return self.trip(check, now, action=action, exit_code=ExitCode.BAD_ACTION)
-        q_des, clamped = safety.clamp_q_des(q_des, self._q_des)
-        self.stats.clamped_steps += int(clamped)
-        self._last_action = action
+            return self.trip(check, now, action=r.action)
+        if not r.ok:
+            return self.trip(r.check, now, action=r.action, exit_code=ExitCode.BAD_ACTION)
+        self.stats.clamped_steps += int(r.clamped)
+        self._last_action = r.action
         self._policy_t_last = now
         self.stats.policy_steps += 1
         self.stats.policy_wall.append(wall)
-        self._publish_pd(q_des, now, action=action, obs=obs, inference_ms=inference_ms, record_latency=True)
+        self._publish_pd(r.q_des, now, action=r.action, obs=obs, inference_ms=inference_ms, record_latency=True)
 
     # --- commands -----------------------------------------------------------------------------------
     def _publish_pd(
@@ -534,13 +446,14 @@ class Controller:
         self.events.append(
             EventRecord(int(check.event), check.event.label, check.detail, self.mode.name.lower(), self.elapsed(now))
         )
-        self._log(f"SAFETY: {check.event.label}: {check.detail} -> damping")
+        self.log(f"SAFETY: {check.event.label}: {check.detail} -> damping")
         if action is not None:
             self._last_action = np.asarray(action, dtype=np.float32)
         self._stop(code, f"{check.event.label}: {check.detail}", now, event=check.event)
 
-    def _refuse(self, reason: str, now: float | None = None) -> None:
-        self._log(f"refused to start: {reason}")
+    def refuse(self, reason: str, now: float | None = None) -> None:
+        """Refuse to start: damping from ``now`` if anything was sent, else stop at once (exit 3)."""
+        self.log(f"refused to start: {reason}")
         self.stop_reason = reason
         self.exit_code = ExitCode.REFUSED
         if now is None:  # refused before any step (embodiment): nothing was ever sent
@@ -602,7 +515,7 @@ class Controller:
             self._shape_checked = True
             if max(abs(a - b) for a, b in zip(st.embodiment, self.embodiment.to_list(), strict=True)) > 1e-3:
                 self.twin_embodiment_mismatch = list(st.embodiment)
-                self._log(
+                self.log(
                     f"warning: the twin simulates embodiment {tuple(round(v, 3) for v in st.embodiment)}, "
                     f"the policy is told {self.embodiment}"
                 )
@@ -622,193 +535,8 @@ class Controller:
         return float(end - self._policy_t0)
 
     def summary(self) -> dict:
-        s = self.stats
-        secs = self.policy_seconds()
-        walls = s.policy_wall
-        loop_hz = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and walls[-1] > walls[0] else 0.0
-        jitter = [abs(v) for v in s.lateness_ms]
-        period_jitter = [abs(v - self.config.period * 1e3) for v in s.period_ms]
-        dist = self.distance()
-        return {
-            "exit_code": int(self.exit_code if self.exit_code is not None else ExitCode.OK),
-            "stop_reason": self.stop_reason,
-            "policy": self.telemetry.policy,
-            "embodiment": self.embodiment.to_list(),
-            "extrapolating": self.extrapolating,
-            "distance_m": round(dist, 4),
-            "speed_mps": round(dist / secs, 4) if secs > 0 else 0.0,
-            "fell": bool(self.fell),
-            "seconds": round(secs, 4),
-            "policy_steps": s.policy_steps,
-            "clock": "lockstep" if isinstance(self.clock, LockstepClock) else "realtime",
-            "loop_hz": round(loop_hz, 3),
-            "deadline_misses": s.deadline_misses,
-            "skipped_periods": s.skipped_periods,
-            "jitter_p99_ms": _pct(jitter, 99),
-            "jitter_max_ms": round(max(jitter), 4) if jitter else None,
-            "wake_lateness_p99_ms": _pct(s.wake_ms, 99),
-            "period_jitter_p99_ms": _pct(period_jitter, 99),
-            "inference_p50_ms": _pct(s.inference_ms, 50),
-            "inference_p99_ms": _pct(s.inference_ms, 99),
-            "state_to_command_p50_ms": _pct(s.state_to_command_ms, 50),
-            "state_to_command_p99_ms": _pct(s.state_to_command_ms, 99),
-            "state_to_command_max_ms": round(max(s.state_to_command_ms), 4) if s.state_to_command_ms else None,
-            "clamped_steps": s.clamped_steps,
-            "safety_events": [e.as_dict() for e in self.events],
-            "malformed_packets": dict(self.state.malformed),
-            "received": dict(self.state.received),
-            "telemetry_messages": self.telemetry.sequence,
-            "commands_sent": self.commands_sent,
-            "foreign_commands": self.foreign_commands,
-            "twin_embodiment_mismatch": self.twin_embodiment_mismatch,
-        }
-
-
-# --- runners ----------------------------------------------------------------------------------------
-#: phase lock: aim to step this long after the newest state arrived, moving at most SLEW per step
-PHASE_TARGET_S = 0.0003
-PHASE_SLEW_S = 0.0001
-PHASE_GAIN = 0.5
-#: ``on_step`` (dashboard) runs only when at least this much time is left before the next step
-ON_STEP_SLACK_S = 0.010
-
-
-def _drain(lc: lcm.LCM, fd: int, limit: int = 200) -> None:
-    for _ in range(limit):
-        r, _, _ = select.select([fd], [], [], 0.0)
-        if not r:
-            return
-        lc.handle()
-
-
-def run_realtime(
-    ctrl: Controller,
-    keyboard: bool = False,
-    on_step: Callable[[Controller], None] | None = None,
-    phase_lock: bool = True,
-) -> None:
-    """Step ``ctrl`` at 50 Hz on its own monotonic clock until it stops.
-
-    Waits in ``select`` on the LCM socket (and stdin for the operator's Enter when
-    ``keyboard``), wakes exactly when the state would go stale (watchdog) and at each step.
-    The step grid is phase-locked to the state stream: each step it moves by at most
-    ``PHASE_SLEW_S`` (0.1 ms) towards ``PHASE_TARGET_S`` after the newest ``leg_control_data``,
-    which keeps the state-to-command latency low without visible period jitter.  (A sender
-    that publishes in bursts, like ``TwinServer.run(pacing="realtime")`` with 10 states every
-    20 ms, cannot be locked onto this way; the robot's steady 500 Hz stream can.)
-    """
-    lc, clock, period = ctrl.lc, ctrl.clock, ctrl.config.period
-    ctrl._log(f"waiting for state on {LEG_DATA} + {STATE_ESTIMATOR}")
-    gc.collect()
-    gc.freeze()  # everything allocated so far (torch, mujoco, the policy) is never scanned again
-    fd = lc.fileno()
-    stdin_fd = sys.stdin.fileno() if keyboard and _stdin_usable() else None
-    next_t = clock()
-    while not ctrl.done:
-        now = clock()
-        wake = next_t
-        stale_at = ctrl.stale_deadline()
-        if stale_at is not None:
-            wake = min(wake, stale_at + 1e-4)
-        timeout = wake - now
-        if timeout > 0:
-            fds = [fd] if stdin_fd is None else [fd, stdin_fd]
-            r, _, _ = select.select(fds, [], [], timeout)
-            if fd in r:
-                lc.handle()
-            if stdin_fd is not None and stdin_fd in r:
-                line = os.read(stdin_fd, 1024)
-                if not line:
-                    stdin_fd = None  # EOF: no keyboard
-                elif ctrl.mode == Mode.READY:
-                    ctrl.operator_go()
-            if ctrl._interrupt:
-                ctrl.watchdog()
-            continue
-        now = clock()
-        if stale_at is not None and now >= stale_at and next_t > now:
-            ctrl.watchdog(now)
-            continue
-        ctrl.stats.wake_ms.append((now - next_t) * 1e3)
-        _drain(lc, fd)
-        step_now = clock()
-        ctrl.step(step_now, scheduled=next_t)
-        next_t += period
-        if on_step is not None and next_t - clock() > ON_STEP_SLACK_S:
-            on_step(ctrl)  # the dashboard: only with time to spare before the next step
-        now = clock()
-        if next_t <= now:  # overran: skip whole periods instead of bursting
-            skipped = math.floor((now - next_t) / period) + 1
-            ctrl.stats.skipped_periods += skipped
-            next_t += skipped * period
-        if phase_lock and ctrl.state.leg is not None:
-            age = (step_now - ctrl.state.leg.received_at) % period  # newest state's age at the step
-            err = age - PHASE_TARGET_S
-            next_t -= max(-PHASE_SLEW_S, min(PHASE_SLEW_S, PHASE_GAIN * err))
-
-
-def run_lockstep(
-    ctrl: Controller, first_timeout: float | None = None, on_step: Callable[[Controller], None] | None = None
-) -> None:
-    """Step once per ``eat_twin_status`` turn signal of a ``--lockstep`` twin (deterministic).
-
-    Controller time is ``k * period`` for the k-th turn; the ``ctrl.clock`` must be the
-    :class:`LockstepClock` the controller was built with.  The twin's 10 Hz periodic status
-    repeats a physics step already stepped on and is ignored.  Wall-clock watchdog: no turn
-    signal for ``LOCKSTEP_STALE_TIMEOUT_S`` (or ``first_timeout`` before the first) -> stale.
-    """
-    clock = ctrl.clock
-    if not isinstance(clock, LockstepClock):
-        raise TypeError("run_lockstep needs a controller built with a LockstepClock")
-    lc = ctrl.lc
-    fd = lc.fileno()
-    turns: list[int] = []
-    last_step = [0]
-
-    def on_status(st) -> None:
-        if st.physics_step > last_step[0]:
-            last_step[0] = st.physics_step
-            turns.append(st.physics_step)
-
-    ctrl.state.on_status = on_status
-    ctrl._log(f"waiting for the lock-step twin's turn signal on {TWIN_STATUS}")
-    first_timeout = ctrl.config.wait_timeout if first_timeout is None else first_timeout
-    last_turn_wall = time.monotonic()
-    started = False
-    while not ctrl.done:
-        limit = safety.LOCKSTEP_STALE_TIMEOUT_S if started else first_timeout
-        remaining = last_turn_wall + limit - time.monotonic()
-        if ctrl._interrupt:  # Ctrl-C: damping on the wall clock, the twin need not answer
-            ctrl.step(clock.next_tick())
-            clock.advance()
-            time.sleep(ctrl.config.period)
-            continue
-        if remaining <= 0:
-            if not started:
-                ctrl._t0 = 0.0
-                ctrl._refuse(f"no twin turn signal (eat_twin_status) within {limit:g} s", clock.next_tick())
-            elif ctrl.active:
-                ctrl.trip(
-                    safety.Check(SafetyEvent.STALE_STATE, f"no lock-step turn signal for {limit:g} s (twin gone?)"),
-                    clock.next_tick(),
-                )
-            # damping continues on the wall clock: the twin is not answering
-            while not ctrl.done:
-                ctrl.step(clock.next_tick())
-                clock.advance()
-                time.sleep(ctrl.config.period)
-            break
-        r, _, _ = select.select([fd], [], [], min(remaining, 0.05))
-        if r:
-            lc.handle()
-        while turns and not ctrl.done:
-            turns.pop(0)
-            started = True
-            last_turn_wall = time.monotonic()
-            ctrl.step(clock.next_tick())
-            clock.advance()
-            if on_step is not None:
-                on_step(ctrl)
+        """The run's JSON summary (:func:`eat_deploy.control.summary.run_summary`)."""
+        return run_summary(self, "lockstep" if isinstance(self.clock, LockstepClock) else "realtime")
 
 
 class LockstepClock:
@@ -832,57 +560,11 @@ class LockstepClock:
         self.k += 1
 
 
-class InProcessLoop:
-    """Twin and controller in one process on one ``memq://`` LCM instance (demo, tests).
-
-    Each :meth:`step`: the twin simulates one period (publishing and taking commands as the
-    robot does), the queued messages are handed out, then the controller steps.  Pass
-    ``advance_twin=False`` to hold the twin (its messages stop: the controller sees stale
-    state).  Deterministic: same inputs, same trajectory as ``run_lockstep`` over LCM.
-    """
-
-    def __init__(self, server, ctrl: Controller) -> None:
-        if not isinstance(ctrl.clock, LockstepClock):
-            raise TypeError("InProcessLoop needs a controller built with a LockstepClock")
-        self.server = server
-        self.ctrl = ctrl
-        self.clock: LockstepClock = ctrl.clock
-
-    def step(self, advance_twin: bool = True) -> None:
-        if advance_twin:
-            self.server.advance(self.ctrl.config.period)
-        lcm_io.drain(self.ctrl.lc)
-        self.ctrl.step(self.clock.next_tick())
-        self.clock.advance()
-
-    def run(self, max_steps: int | None = None, on_step: Callable[[Controller], None] | None = None) -> None:
-        n = 0
-        while not self.ctrl.done and (max_steps is None or n < max_steps):
-            self.step()
-            n += 1
-            if on_step is not None:
-                on_step(self.ctrl)
-        # the last damping command reaches the twin
-        self.server.advance(self.ctrl.config.period)
-
-
-def _stdin_usable() -> bool:
-    """A terminal or a pipe to read the operator's Enter from (EOF later disables it)."""
-    try:
-        return sys.stdin is not None and sys.stdin.fileno() >= 0
-    except (ValueError, OSError):
-        return False
-
-
 __all__ = [
     "Controller",
     "ControllerConfig",
     "ExitCode",
-    "InProcessLoop",
     "LockstepClock",
     "Mode",
-    "StandPolicy",
     "TELEMETRY_CHANNEL",
-    "run_lockstep",
-    "run_realtime",
 ]

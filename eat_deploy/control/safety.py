@@ -19,12 +19,12 @@ lock-step turn signal  1.0 s wall      ``--lockstep``: no ``eat_twin_status`` tu
                                        -> stale (the twin is gone); state age itself is
                                        then counted in steps (50 ms = 3 turns without state)
 tilt                   0.5 rad         \\|roll\\| or \\|pitch\\| >= 0.5 rad, the MIT
-                                       ``SafetyChecker`` value (reference sheet 8.2); gates
+                                       ``SafetyChecker`` value (Cheetah-Software's SafetyChecker); gates
                                        the start (refuse) and trips the run (damping)
 action range           \\|a\\| <= 25     raw network output; 25 x 0.25 rad = 6.25 rad, beyond
                                        every joint's range: such an output is a broken
                                        policy, not a gait.  NaN/Inf are always rejected
-q_des joint limits     see JOINT_*     targets are clamped (not rejected) into the range
+q_des joint limits     see below       targets are clamped (not rejected) into the range
                                        the legs reach without self-collision
 q_des step             0.4 rad/step    per 20 ms policy step (20 rad/s, half the 40 rad/s
                                        no-load joint speed); targets are rate-limited, not
@@ -37,10 +37,11 @@ damping                kp 0, kd 1.0    damping-only stop (``edampCommand``-like)
                                        kd, 10 N m at 10 rad/s, under the spine clamp
 =====================  ==============  =====================================================
 
-Joint limits for targets (robot order abad, hip, knee; robot sign convention): abad
-+-1.0 rad (spine soft stop is 1.5), hip +-2.6 rad (URDF thigh range), knee
-[0.2, 2.7] rad (2.7 = the fold pose; the knee has no spine soft stop at all, so a
-negative, hyper-extended target is clamped here).
+Joint limits for targets: the ``target`` columns of the robot's one joint-limit table
+(``sim_twin.robot.JOINT_LIMITS``, with its sources), inside the mechanical range the twin's
+joints have: abad +-1.0 rad (spine soft stop is 1.5), hip +-2.6 rad (URDF thigh range), knee
+[0.2, 2.7] rad (2.7 = the fold pose; the knee has no spine soft stop at all, so a negative,
+hyper-extended target is clamped here).
 """
 
 from __future__ import annotations
@@ -51,19 +52,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_twin import robot
-from sim_twin.embodiment import Embodiment
+from sim_twin.embodiment import RANGE_TOL, Embodiment, EmbodimentBox
 
 # --- limits ----------------------------------------------------------------------------------------
 STALE_TIMEOUT_S = 0.050
 LOCKSTEP_STALE_TIMEOUT_S = 1.0
 TILT_LIMIT_RAD = 0.5
 ACTION_LIMIT = 25.0
-JOINT_LOWER = np.array([-1.0, -2.6, 0.2] * robot.NUM_LEGS)
-JOINT_UPPER = np.array([1.0, 2.6, 2.7] * robot.NUM_LEGS)
+#: the target clamp, per joint (robot order) [rad]: the robot's joint-limit table
+JOINT_LOWER = robot.TARGET_LOWER
+JOINT_UPPER = robot.TARGET_UPPER
 MAX_TARGET_STEP_RAD = 0.4
 DAMPING_KD = 1.0
 INFERENCE_LIMIT_S = 0.050
-#: gains while standing up, holding the stand and running the policy (reference sheet 10.2)
+#: gains while standing up, holding the stand and running the policy (Cheetah-Software's stand-up)
 POLICY_KP = robot.POLICY_KP
 POLICY_KD = robot.POLICY_KD
 
@@ -180,7 +182,7 @@ def check_embodiment(
     e: Embodiment,
     policy_range: tuple[np.ndarray, np.ndarray] | None,
     allow_extrapolation: bool = False,
-    tol: float = 1e-6,
+    tol: float = RANGE_TOL,
 ) -> str | None:
     """None when ``e`` lies inside the policy's training range, else the reason (refuse to start).
 
@@ -189,14 +191,7 @@ def check_embodiment(
     """
     if policy_range is None or allow_extrapolation:
         return None
-    lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in policy_range)
-    x = e.as_array().astype(np.float64)
-    names = ("torso", "front_tibia", "hind_tibia")
-    bad = [
-        f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]"
-        for n, v, a, b in zip(names, x, lo, hi, strict=True)
-        if not a - tol <= v <= b + tol
-    ]
+    bad = [f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]" for n, v, a, b in EmbodimentBox.of(*policy_range).outside(e, tol)]
     if bad:
         return (
             "embodiment outside the policy's training range: "

@@ -2,7 +2,7 @@
 
 Dimensions are ``Integer`` indices into the catalogue options that lie inside the search ranges
 (torso spacer stacks, front tubes, hind tubes), never continuous lengths snapped afterwards
-(twin-and-tools.md §5.3).  The optimiser minimises ``-distance``.  It is told the *as-built*
+(docs/evolution.md).  The optimiser minimises ``-distance``.  It is told the *as-built*
 indices.  Persistence: a pickle for exact continuation, rebuilt from the journal when absent or
 stale (see :mod:`eat_deploy.evolve.session`).
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from calibration.parts import Catalogue, CatalogueError, TorsoOption, Tube
 from sim_twin.embodiment import Embodiment, EmbodimentError
 
-DIM_NAMES = ("torso", "front_tibia", "hind_tibia")
+DIM_NAMES = Embodiment.FIELDS
 #: random trials before the GP takes over
 DEFAULT_INITIAL_POINTS = 5
 #: feasibility of a catalogue's index grid (checking ~1000 embodiments takes ~0.2 s)

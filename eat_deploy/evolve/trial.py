@@ -7,7 +7,8 @@ Definition (docs/evolution.md, after the EAT paper's protocol):
   (0.5 m) ahead; beyond the edge the ground is ``step_height`` (0.10 m) lower;
 * the fixed policy gets the trial's embodiment (``policy.reset([e])``) and walks from the first
   control step at 50 Hz with the fixed forward command, PD kp 20 / kd 0.5 on the twin's
-  actuation law (the same observation builder and action map as training and the robot);
+  actuation law, through the robot's own policy step (``eat_deploy.control.policy_step``: the
+  observation the policy's config asks for, the action check, the clamp of the targets);
 * it ends at a fall (``Twin.fallen``: trunk on the ground or tilt > 1 rad), at the cap, or
   after ``max_seconds``;
 * score = furthest forward trunk position past the edge before the fall, clipped to
@@ -75,13 +76,6 @@ class TrialOutcome:
         return asdict(self)
 
 
-def policy_obs_dim(policy) -> int:
-    from sim_twin.policy_io import OBS_DIM
-
-    dim = getattr(policy, "obs_dim", None) or getattr(policy, "config", {}).get("obs_dim")
-    return int(dim) if dim else OBS_DIM
-
-
 def run_twin_trial(policy, embodiment: Embodiment, spec: TrialSpec = TrialSpec()) -> TrialOutcome:
     """Run one trial in-process (Twin + policy_io); deterministic for a given spec and policy."""
     if int(spec.repeats) == 1:
@@ -100,37 +94,38 @@ def run_twin_trial(policy, embodiment: Embodiment, spec: TrialSpec = TrialSpec()
 
 def run_episode(policy, embodiment: Embodiment, spec: TrialSpec, start_before_edge_m: float) -> TrialOutcome:
     """One episode: start ``start_before_edge_m`` before the edge, walk, score (module docstring)."""
+    from eat_deploy.control import policy_step, safety
+    from eat_deploy.policy.base import PolicyError
     from sim_twin import robot
-    from sim_twin.policy_io import FORWARD_COMMAND, OBS_DIM, action_to_q_des, build_observation, projected_gravity
     from sim_twin.terrain import Terrain
     from sim_twin.twin import JointCommand, Twin
 
+    try:
+        obs_spec = policy_step.ObsSpec.of(policy)
+    except PolicyError as exc:
+        return TrialOutcome("failed", None, reason=str(exc))
     twin = Twin(embodiment, Terrain("step", spec.step_height, start_before_edge_m), seed=spec.seed)
     edge = start_before_edge_m
     x0 = float(twin.base_position[0])
-    command = FORWARD_COMMAND if policy_obs_dim(policy) == OBS_DIM + 3 else None
-    kp = np.full(robot.NUM_JOINTS, robot.POLICY_KP)
-    kd = np.full(robot.NUM_JOINTS, robot.POLICY_KD)
+    kp, kd = safety.policy_gains()
     substeps = max(1, round(POLICY_DT / twin.dt))
     policy.reset([embodiment])
     last = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
+    q_des = robot.DEFAULT_POSE.copy()  # it starts standing: the clamp's first reference, as on the robot
     max_x = x0
     n_steps = int(math.ceil(spec.max_seconds / POLICY_DT))
     fell = False
     t = 0.0
     for _ in range(n_steps):
         s = twin.state()
-        obs = build_observation(s.v_body, s.omega_body, projected_gravity(s.quat), s.q, s.qd, last, command)
-        try:
-            action = np.asarray(policy.act(obs[None, :]), dtype=np.float32).reshape(-1)
-        except Exception as exc:  # a policy that crashes is a failed trial, with the reason
-            return TrialOutcome("failed", None, reason=f"policy raised {type(exc).__name__}: {exc}", seconds=t)
-        if action.shape != (robot.NUM_JOINTS,) or not np.all(np.isfinite(action)):
-            return TrialOutcome("failed", None, reason="policy returned a non-finite or mis-shaped action", seconds=t)
-        twin.set_command(JointCommand.spi_debug(action_to_q_des(action.astype(np.float64)), kp, kd))
+        r = policy_step.step(policy, obs_spec.observe(s.v_body, s.omega_body, s.quat, s.q, s.qd, last), q_des)
+        if not r.ok:  # the robot would be stopped here: a failed trial, with the reason
+            reason = r.check.detail if r.action is None else f"bad action: {r.check.detail}"
+            return TrialOutcome("failed", None, reason=reason, seconds=t)
+        twin.set_command(JointCommand.spi_debug(r.q_des, kp, kd))
         twin.step(substeps)
         t += POLICY_DT
-        last = action
+        last, q_des = r.action, r.q_des
         if not np.all(np.isfinite(twin.data.qpos)):
             return TrialOutcome("failed", None, reason="simulation became unstable (non-finite state)", seconds=t)
         if twin.fallen():

@@ -74,7 +74,7 @@ class Wizard:
         t.add_row("FR, FL tibia", b.front.id, f"{b.front_measured_m:.3f} m (nominal {b.front.nominal_m:.3f})")
         t.add_row("HR, HL tibia", b.hind.id, f"{b.hind_measured_m:.3f} m (nominal {b.hind.nominal_m:.3f})")
         t.add_row("torso spacer stack", b.torso.label, f"{b.torso.thickness_m * 100:.0f} cm -> torso {e.torso:.3f}")
-        t.add_row("embodiment", "", f"{e.torso:.3f}, {e.front_tibia:.3f}, {e.hind_tibia:.3f}")
+        t.add_row("embodiment", "", ", ".join(f"{v:.3f}" for v in e.values()))
         return t
 
     # --- the loop ---------------------------------------------------------------------------------

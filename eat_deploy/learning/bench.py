@@ -90,7 +90,7 @@ def _model_to_time(policy: str, horizon: int, architecture: tuple[int, int, int]
                 f"--architecture {','.join(map(str, architecture))}: timed an untrained banded EAT of that size "
                 f"with H={horizon}")
     try:
-        pol = load_policy(policy)
+        pol = load_policy(policy, backend="torch")
         model = getattr(pol, "model", None)
         if model is None or not hasattr(model, "step"):
             raise PolicyError(f"{policy} is not a sequence model")
@@ -112,7 +112,8 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
 
     import torch
 
-    from eat_deploy.policy.sequence import OnnxStep, export_step_onnx
+    from eat_deploy.policy.export import export_step_onnx
+    from eat_deploy.policy.onnx_policy import RollingStep, init_cache, open_session
 
     torch.set_num_threads(1)
     model, name, path, note = _model_to_time(policy, horizon, architecture)
@@ -127,17 +128,17 @@ def bench_policy(policy: str = "eat", steps: int = 1000, horizon: int = 20, warm
     with tempfile.TemporaryDirectory() as d:
         onnx_path = Path(d) / "step.onnx"
         if path is not None and (Path(path) / "model.onnx").is_file():
-            onnx_path = Path(path) / "model.onnx"  # the shipped export, as the control loop runs it
+            onnx_path = Path(path) / "model.onnx"  # the shipped export (hash-checked on load), as the robot runs it
         else:
             export_step_onnx(model, onnx_path)
-        sess = OnnxStep(onnx_path, threads=1)
+        sess = open_session(onnx_path, threads=1)
     with torch.inference_mode():
         o, e1 = torch.from_numpy(obs)[None], torch.from_numpy(emb)
         e_t = e1[None].expand(1, n, emb.shape[1]) if cfg.emb_dim else None  # e at every step, for the reference
         gc.collect()
         gc.freeze()  # as the controller does before its loop
         for _ in range(rounds):
-            step = sess.rolling(*(x.numpy() for x in model.init_cache(1)))
+            step = RollingStep(sess, init_cache(cfg, 1))
             onnx_acts, t_onnx = _onnx_episode(step, obs, emb, cfg.act_dim)
             ts += t_onnx[warmup:]
             a_t = torch.from_numpy(onnx_acts)[None]

@@ -1,9 +1,9 @@
 """Copy a training run into ``eat_deploy/policies/<name>/`` (the loadable files only).
 
 ``python -m eat_deploy.learning.bundle RUN_DIR NAME``: copies ``config.json``,
-``model.safetensors`` and ``model.onnx`` (if present), after checking that the run loads as a policy.
-A banded sequence model without ``model.onnx`` (a mid-run checkpoint) gets it exported here, so the
-bundled policy never has to export at start-up.
+``model.safetensors`` and ``model.onnx`` (if present), after checking that the run loads as a policy
+(torch backend: hashes and tensors).  A checkpoint without ``model.onnx`` (a mid-run one) gets it
+exported here (needs torch), so the bundled policy loads torch-free.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def bundle(run: Path, name: str, root: Path | None = None) -> Path:
     from eat_deploy.policy.base import BUNDLED_DIR, load_policy
 
     run = Path(run)
-    load_policy(run)  # refuse anything that does not load
+    load_policy(run, backend="torch")  # refuse anything that does not load
     dst = Path(root or BUNDLED_DIR) / name
     if dst.exists():
         shutil.rmtree(dst)
@@ -30,18 +30,19 @@ def bundle(run: Path, name: str, root: Path | None = None) -> Path:
         if (run / f).is_file():
             shutil.copy2(run / f, dst / f)
     _export_onnx_if_missing(dst)
-    load_policy(dst)
+    load_policy(dst)  # and torch-free
     return dst
 
 
 def _export_onnx_if_missing(dst: Path) -> None:
-    from eat_deploy.policy.sequence import has_onnx_step, load_model, write_onnx_step
+    from eat_deploy.policy.checkpoint import has_onnx_export
+    from eat_deploy.policy.export import export_checkpoint
 
     cfg = json.loads((dst / "config.json").read_text())
-    if (dst / "model.onnx").is_file() or not has_onnx_step(cfg["kind"], cfg.get("architecture", {})):
+    if cfg.get("kind") == "expert-mlp" or (dst / "model.onnx").is_file():
         return
-    write_onnx_step(load_model(dst, cfg), dst, cfg)
-    (dst / "config.json").write_text(json.dumps(cfg, indent=1) + "\n")
+    if has_onnx_export(cfg["kind"], cfg.get("architecture", {})):
+        export_checkpoint(dst)
 
 
 if __name__ == "__main__":

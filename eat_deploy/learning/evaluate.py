@@ -37,13 +37,20 @@ def policy_label(spec: str, taken: set[str]) -> str:
 
 def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: int, nthread: int,
             on_step=None) -> dict[str, np.ndarray]:
-    """First-episode return, distance and fall flag of ``agents`` robots per shape: arrays (cells, agents)."""
-    from sim_twin.env import EnvConfig, LeggedEnv, Randomization
+    """First-episode return, distance and fall flag of ``agents`` robots per shape: arrays (cells, agents).
+
+    Each step is the controller's, batched (``eat_deploy.control.batched_step``): the observation the
+    policy's config asks for, the action check (a robot with a bad action is stopped: it counts as
+    fallen), the PD targets clamped into the joint limits.
+    """
+    from eat_deploy.control.batched_step import ClampedEnv
+    from eat_deploy.control.policy_step import ObsSpec, act_batch
+    from sim_twin.env import EnvConfig, Randomization
 
     emb = [e for e in shapes for _ in range(agents)]
     rand = Randomization().noisy() if noisy else Randomization()
     cfg = EnvConfig(episode_s=seconds, obs_noise=1.0, nthread=nthread)
-    env = LeggedEnv(emb, cfg=cfg, rand=rand, seed=seed)
+    env = ClampedEnv(emb, ObsSpec.of(policy), cfg=cfg, rand=rand, seed=seed)
     n, steps = env.num_envs, env.max_episode_length
     obs = env.reset()
     policy.reset(emb)
@@ -54,10 +61,9 @@ def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: i
     x0 = env.qpos[:, 0].copy()
     length = np.zeros(n, dtype=np.int64)
     for k in range(steps):
-        act = policy.act(obs)
-        if not np.all(np.isfinite(act)):
-            act = np.nan_to_num(act, nan=0.0, posinf=0.0, neginf=0.0)
+        act, bad = act_batch(policy.act, obs)
         obs, rew, term, to, info = env.step(act)
+        term = term | bad
         ret += rew * alive
         length += alive
         dist = np.where(alive, info["pos"][:, 0] - x0, dist)
@@ -90,7 +96,7 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
         raise UserError("give at least one --policy")
     shapes = parse_grid(grid)
     taken: set[str] = set()
-    loaded = [(policy_label(p, taken), load_policy(p)) for p in policies]  # fail fast on a bad name
+    loaded = [(policy_label(p, taken), load_policy(p, backend="torch")) for p in policies]  # fail fast; batched
     if embodiment_input is not None:
         from eat_deploy.policy.sequence import EMBODIMENT_INPUTS
 

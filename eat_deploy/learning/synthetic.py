@@ -27,7 +27,7 @@ def make_dataset(path: Path, shapes: str = "0.3,0.2,0.2;0.2,0.3,0.25", trajector
                  seed: int = 0, nthread: int = 1) -> Path:
     """Write a valid expert-dataset file (eat_deploy.data.dataset schema) of scripted rollouts."""
     from eat_deploy.data.dataset import DatasetWriter, Trajectory
-    from sim_twin.embodiment import parse_grid
+    from sim_twin.embodiment import FIELDS, parse_grid
     from sim_twin.env import EnvConfig, LeggedEnv, Randomization
     from sim_twin.policy_io import FORWARD_COMMAND, OBS_DIM, layout_metadata
 
@@ -37,7 +37,7 @@ def make_dataset(path: Path, shapes: str = "0.3,0.2,0.2;0.2,0.3,0.25", trajector
     attrs = {
         "obs_layout": layout_metadata(), "obs_version": layout_metadata()["obs_version"], "dt": cfg.dt,
         "decimation": cfg.decimation, "policy_dt": cfg.policy_dt, "command": FORWARD_COMMAND.tolist(),
-        "shapes": [e.to_list() for e in grid], "embodiment_order": ["torso", "front_tibia", "hind_tibia"],
+        "shapes": [e.to_list() for e in grid], "embodiment_order": list(FIELDS),
         "expert_ids": [f"scripted-{i}" for i in range(len(grid))], "expert_gates": [{} for _ in grid],
         "randomization": {**rand.__dict__, "obs_noise": 0.0}, "env": cfg.to_dict(),
         "trajectory_steps": steps, "trajectories_per_shape": trajectories, "seed": seed, "synthetic": True,

@@ -61,7 +61,7 @@ class TrainConfig:
     log_every: int = 25
     threads: int = 0  # torch threads; 0: leave torch's default
     device: str = "auto"
-    export_onnx: bool = True  # ship model.onnx (the exported rolling-cache step) with a final banded EAT
+    export_onnx: bool = True  # ship model.onnx (what the torch-free runtime runs) with a final checkpoint
     #: warm start: a trained checkpoint (name or path) of the same kind, cut down to this architecture
     #: (fewer blocks, narrower MLP: eat_deploy.learning.shrink); its normalisation is kept
     init_from: str = ""
@@ -373,7 +373,7 @@ def train(cfg: TrainConfig, data_path: Path, out: Path, *, resume: bool = False,
             training["init"] = init
         save_checkpoint(out, cfg.model, model, arch, norm=norm,
                         emb_range=None if cfg.model == "transformer" else data.emb_range, training=training,
-                        onnx=final and cfg.export_onnx and cfg.model == "eat" and cfg.mode == "banded")
+                        onnx=final and cfg.export_onnx)
         save_train_state(out, opt, {"step": step, "elapsed_s": elapsed, "history": history[-400:],
                                     "rng": {str(rank): rng.bit_generator.state}, "torch_rng": cfg.seed})
 

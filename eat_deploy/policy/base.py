@@ -6,9 +6,14 @@ control step at a time, for a batch of robots that share nothing but the weights
 Sequence models keep their history inside; :meth:`Policy.reset` starts new episodes.
 
 A checkpoint on disk is a folder (or the ``config.json`` inside it) holding
-``config.json`` (with at least ``"kind"``) and ``model.safetensors``.  Loading never
-executes pickled code.  Bundled policies live in ``eat_deploy/policies/<name>/`` and are
-selected by name.
+``config.json`` (with at least ``"kind"`` and the SHA-256 of each weight file),
+``model.safetensors`` and, for the learned kinds, ``model.onnx``.  Loading never executes
+pickled code and refuses a file whose hash differs from the recorded one.  Bundled policies live
+in ``eat_deploy/policies/<name>/`` and are selected by name.
+
+Backends: ``onnx`` (the default) runs every bundled policy with ONNX Runtime and numpy alone,
+never importing torch; ``torch`` gives the learned kinds as torch modules (training, batched
+evaluation, benchmarks).  The PPO experts are numpy MLPs under either.
 """
 
 from __future__ import annotations
@@ -47,12 +52,13 @@ class Policy(Protocol):
         """(min, max) of the embodiments it was trained on, or None if it ignores e."""
 
 
-Loader = Callable[[Path, dict], Policy]
+Loader = Callable[..., Policy]  # loader(path, config, backend=...) -> Policy
 _LOADERS: dict[str, Loader] = {}
+BACKENDS = ("onnx", "torch")
 
 
 def register_loader(kind: str, loader: Loader) -> None:
-    """Make ``config.json`` files with ``"kind": kind`` loadable."""
+    """Make ``config.json`` files with ``"kind": kind`` loadable; the loader takes ``backend=`` too."""
     _LOADERS[kind] = loader
 
 
@@ -60,7 +66,7 @@ def _import_loaders() -> None:
     # policy modules register themselves on import; import lazily to keep the CLI fast
     import importlib
 
-    for mod in ("eat_deploy.policy.expert", "eat_deploy.policy.sequence"):
+    for mod in ("eat_deploy.policy.expert", "eat_deploy.policy.learned"):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:
@@ -88,8 +94,10 @@ def resolve(name_or_path: str | Path) -> Path:
     raise PolicyError(f"no policy named or at {str(name_or_path)!r} (bundled: {names})")
 
 
-def load_policy(name_or_path: str | Path) -> Policy:
-    """Load a bundled policy by name, or a checkpoint folder by path."""
+def load_policy(name_or_path: str | Path, backend: str = "onnx") -> Policy:
+    """Load a bundled policy by name, or a checkpoint folder by path, on ``backend`` (``onnx`` or ``torch``)."""
+    if backend not in BACKENDS:
+        raise PolicyError(f"backend must be one of {BACKENDS}, got {backend!r}")
     path = resolve(name_or_path)
     try:
         config = json.loads((path / "config.json").read_text())
@@ -101,4 +109,4 @@ def load_policy(name_or_path: str | Path) -> Policy:
     loader = _LOADERS.get(config["kind"])
     if loader is None:
         raise PolicyError(f"{path}: unknown policy kind {config['kind']!r} (known: {sorted(_LOADERS)})")
-    return loader(path, config)
+    return loader(path, config, backend=backend)

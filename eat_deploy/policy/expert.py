@@ -2,7 +2,8 @@
 
 Why NumPy: for one robot at 50 Hz a 45-128-64-32-12 MLP is ~10 us in NumPy against ~100 us
 of torch dispatch overhead, and it keeps the onboard controller free of torch.  Weights are
-read from ``model.safetensors`` only (no pickle); every shape is checked against the config.
+read from ``model.safetensors`` only (no pickle); every shape is checked against the config and
+the file against the ``model_sha256`` it records.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from eat_deploy.policy.base import PolicyError, register_loader
+from eat_deploy.policy.checkpoint import sha256, verify_file
 from sim_twin.embodiment import Embodiment
 from sim_twin.policy_io import ACT_DIM, layout_metadata
 
@@ -59,7 +61,7 @@ class ExpertPolicy:
 
 def export_actor(out_dir: Path, layers: list[tuple[np.ndarray, np.ndarray]], *, embodiment: Embodiment,
                  extra: dict) -> Path:
-    """Write ``config.json`` + ``model.safetensors`` for an MLP given as [(W, b), ...]."""
+    """Write ``config.json`` (with the weights' ``model_sha256``) + ``model.safetensors`` for an MLP [(W, b), ...]."""
     from safetensors.numpy import save_file
 
     out_dir = Path(out_dir)
@@ -77,18 +79,22 @@ def export_actor(out_dir: Path, layers: list[tuple[np.ndarray, np.ndarray]], *, 
                          "output": "deterministic gaussian mean"},
         "obs": layout_metadata(),
         "embodiment": embodiment.to_list(),
-        "embodiment_order": ["torso", "front_tibia", "hind_tibia"],
+        "embodiment_order": list(Embodiment.FIELDS),
         **extra,
     }
     tmp = out_dir / "model.safetensors.tmp"
     save_file(tensors, str(tmp))
     tmp.replace(out_dir / "model.safetensors")
+    config["model_sha256"] = sha256(out_dir / "model.safetensors")
     (out_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     return out_dir
 
 
-def load_expert(path: Path, config: dict) -> ExpertPolicy:
-    """Loader registered for ``kind: expert-mlp``: safetensors weights, validated against the config."""
+def load_expert(path: Path, config: dict, backend: str = "onnx") -> ExpertPolicy:
+    """Loader registered for ``kind: expert-mlp``: safetensors weights, validated against the config.
+
+    The same numpy MLP on every ``backend``: the experts never need torch or ONNX Runtime.
+    """
     from safetensors import SafetensorError
     from safetensors.numpy import load_file
 
@@ -122,6 +128,7 @@ def load_expert(path: Path, config: dict) -> ExpertPolicy:
     obs = config.get("obs", {})
     if obs.get("obs_dim") != dims[0]:
         raise PolicyError(f"{path}: obs layout dim {obs.get('obs_dim')} != network input {dims[0]}")
+    verify_file(path, config, "model.safetensors", "model_sha256")
     return ExpertPolicy(layers, config, name=path.name)
 
 

@@ -3,7 +3,7 @@
 Tokens per timestep t are (e_t, s_t, a_t) for EAT and (s_t, a_t) for the vanilla
 Transformer baseline (``emb_dim = 0``).  Each modality has its own linear embedding, a learned
 timestep embedding is added to every token of a timestep, one LayerNorm sits on the stacked
-embeddings (Decision Transformer, learning-settings.md 4.1), then a pre-LN GPT body
+embeddings (as in Decision Transformer, Chen et al. 2021), then a pre-LN GPT body
 (nanoGPT-style).  a_t is read from the hidden state of the s_t token through a linear head: no
 tanh, the experts' actions are unbounded.
 
@@ -31,63 +31,14 @@ export of :class:`StepModule` takes raw observations and returns raw actions.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
-MODES = ("banded", "windowed")
+from eat_deploy.policy.gpt_config import MODES, GPTConfig
 
-
-@dataclass
-class GPTConfig:
-    obs_dim: int = 45
-    act_dim: int = 12
-    emb_dim: int = 3  # 0: no embodiment token (vanilla Transformer)
-    horizon: int = 20  # H: timesteps of context
-    mode: str = "banded"
-    d_model: int = 128
-    n_layer: int = 3
-    n_head: int = 1
-    dropout: float = 0.1
-    max_timestep: int = 1024
-    mlp_ratio: int = 4
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.horizon < 1:
-            raise ValueError("horizon must be >= 1")
-        if self.n_layer < 1 or self.mlp_ratio < 1:
-            raise ValueError(f"n_layer and mlp_ratio must be >= 1, got {self.n_layer} and {self.mlp_ratio}")
-        if self.d_model % self.n_head:
-            raise ValueError(f"d_model {self.d_model} is not divisible by n_head {self.n_head}")
-
-    @property
-    def tokens_per_step(self) -> int:
-        return 3 if self.emb_dim else 2
-
-    @property
-    def band(self) -> int:
-        """W: a token attends to itself and the W - 1 tokens before it (banded mode)."""
-        return self.tokens_per_step * self.horizon - 1
-
-    @property
-    def cache_len(self) -> int:
-        """Tokens kept per layer by the rolling cache."""
-        return max(self.band - 1, 1)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> GPTConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown architecture fields {sorted(unknown)}")
-        return cls(**d)
+__all__ = ["GPT", "MLP", "MODES", "GPTConfig", "StepModule"]
 
 
 def _neg(x: torch.Tensor) -> float:
@@ -241,8 +192,7 @@ class GPT(nn.Module):
     # --- rolling-cache step (banded mode) -----------------------------------------------------
     def init_cache(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.cfg
-        shape = (cfg.n_layer, batch, cfg.n_head, cfg.cache_len, cfg.d_model // cfg.n_head)
-        z = torch.zeros(shape, device=device)
+        z = torch.zeros(cfg.cache_shape(batch), device=device)
         return z, z.clone(), torch.zeros(batch, cfg.cache_len, dtype=torch.bool, device=device)
 
     def step(self, prev_act, emb, obs, t, k_cache, v_cache, cache_valid):

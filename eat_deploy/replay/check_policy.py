@@ -6,9 +6,11 @@ builder (``sim_twin.policy_io.build_observation``), the raw action and the q_des
 embodiment and the policy name.  This module pairs each policy-mode telemetry message with the
 command sent just before it, feeds the observations *in order* to a fresh copy of the policy
 (``policy.reset([embodiment])`` at the start of every policy episode, so sequence models get
-their history), maps the action to q_des exactly as the controller does (``action_to_q_des``,
-then ``safety.clamp_q_des`` against the previous command) and compares with the logged
-command's q_des, joint by joint.
+their history) through the controller's own step (``eat_deploy.control.policy_step.step``:
+action check, ``action_to_q_des``, then ``safety.clamp_q_des`` against the previous command)
+and compares with the logged command's q_des, joint by joint.  The telemetry carries the 45-D
+observation; a policy whose config asks for the command block gets it appended, as the
+controller gave it.
 
 Differences come from float32 on the wire (~1e-7 rad) unless the policy, the action map or the
 clamp changed, or the policy is not deterministic.
@@ -95,23 +97,11 @@ def extract_steps(events: list[Event], command_channel: str = COMMAND_CHANNEL,
     return steps, stats
 
 
-def load_named_policy(name: str):
-    """The policy for a telemetry name or a path: ``stand``, a bundled name, a checkpoint folder."""
-    if name == "stand":
-        from eat_deploy.control.controller import StandPolicy
-
-        return StandPolicy()
-    from eat_deploy.policy.base import load_policy
-
-    return load_policy(name)
-
-
 def check_policy(events: list[Event], policy=None, tolerance: float = DEFAULT_TOLERANCE) -> dict:
     """Re-run and diff; ``policy`` overrides the name in the telemetry (an object or a name/path)."""
-    from eat_deploy.control import safety
-    from eat_deploy.control.controller import policy_obs_dim
+    from eat_deploy.control.policy_step import ObsSpec, step
+    from eat_deploy.policy.base import PolicyError, load_policy
     from sim_twin.embodiment import Embodiment
-    from sim_twin.policy_io import COMMAND_SCALE, FORWARD_COMMAND, OBS_DIM, action_to_q_des
 
     steps, stats = extract_steps(events)
     if not steps:
@@ -123,27 +113,25 @@ def check_policy(events: list[Event], policy=None, tolerance: float = DEFAULT_TO
         if len(names) > 1:
             raise NothingToCompare(f"the log holds several policies ({', '.join(names)}); pass --policy")
         policy = names[0]
-    pol = load_named_policy(policy) if isinstance(policy, str) else policy
-    obs_dim = policy_obs_dim(pol)
-    extra = None
-    if obs_dim == OBS_DIM + 3:
-        extra = (FORWARD_COMMAND * COMMAND_SCALE).astype(np.float32)
-    elif obs_dim != OBS_DIM:
-        raise NothingToCompare(f"policy {getattr(pol, 'name', policy)!r} takes {obs_dim} observation dims; "
-                               f"telemetry carries {OBS_DIM}")
+    pol = load_policy(policy) if isinstance(policy, str) else policy
+    try:
+        obs_spec = ObsSpec.of(pol)
+    except PolicyError as exc:
+        raise NothingToCompare(f"policy {getattr(pol, 'name', policy)!r}: {exc}") from None
     diffs = np.zeros((len(steps), 12))
     action_diffs = np.zeros((len(steps), 12))
-    episodes = 0
+    episodes = bad_actions = 0
     for i, s in enumerate(steps):
         if s.new_episode:
             pol.reset([Embodiment.from_sequence(s.embodiment)])
             episodes += 1
-        obs = s.observation if extra is None else np.concatenate([s.observation, extra])
-        action = np.asarray(pol.act(obs[None, :]), dtype=np.float32).reshape(-1)
-        q_des = action_to_q_des(action.astype(np.float64))
-        q_des, _ = safety.clamp_q_des(q_des, s.previous_q_des)
-        diffs[i] = np.abs(q_des - s.command_q_des)
-        action_diffs[i] = np.abs(action.astype(np.float64) - s.action)
+        r = step(pol, obs_spec.complete(s.observation), s.previous_q_des)
+        if not r.ok:  # the controller would have tripped instead of sending this command
+            bad_actions += 1
+            diffs[i] = action_diffs[i] = np.inf
+            continue
+        diffs[i] = np.abs(r.q_des - s.command_q_des)
+        action_diffs[i] = np.abs(r.action.astype(np.float64) - s.action)
     max_diff = float(np.nanmax(diffs)) if np.all(np.isfinite(diffs)) else float("inf")
     worst = int(np.argmax(diffs.max(axis=1)))
     return {
@@ -157,6 +145,7 @@ def check_policy(events: list[Event], policy=None, tolerance: float = DEFAULT_TO
         "per_joint_mean": diffs.mean(axis=0).tolist(),
         "action_max_abs_diff": float(action_diffs.max()),
         "worst_step_sequence": steps[worst].sequence,
+        "bad_actions": bad_actions,
         "tolerance": tolerance,
         "passed": bool(max_diff <= tolerance),
         **{k: v for k, v in stats.items() if k != "telemetry"},

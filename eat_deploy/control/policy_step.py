@@ -1,0 +1,166 @@
+"""The one policy step: observation -> policy -> action check -> PD targets -> clamp.
+
+Every place that runs a policy on a robot, real or simulated, goes through here: the onboard
+controller (``eat-deploy run`` / ``demo``), the evolution twin trial (``evolve --twin``),
+``replay --check-policy``, the expert gate and the batched evaluation (the last two vectorised
+over the batch axis, :mod:`eat_deploy.control.batched_step`).  What a policy takes is read
+from its config by :meth:`ObsSpec.from_config` alone, so a 48-D policy (one trained with the
+velocity command block) gets the command everywhere or nowhere.
+
+The observation builder and the action map are :mod:`sim_twin.policy_io`'s (the training env
+uses them too); the action check and the clamp are the safety layer's
+(:func:`~eat_deploy.control.safety.check_action`, :func:`~eat_deploy.control.safety.clamp_q_des`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from eat_deploy.control import safety
+from eat_deploy.control.safety import Check, SafetyEvent
+from eat_deploy.policy.base import PolicyError
+from sim_twin import robot
+from sim_twin.policy_io import (
+    ACT_DIM,
+    ACTION_SCALE,
+    FORWARD_COMMAND,
+    OBS_DIM,
+    action_to_q_des,
+    build_observation,
+    projected_gravity,
+)
+
+#: dims of the optional velocity command block (vx, vy, yaw rate)
+COMMAND_DIM = 3
+
+
+@dataclass(frozen=True)
+class ObsSpec:
+    """The observation a policy takes: the 45-D state, or 48-D with the forward command appended."""
+
+    obs_dim: int = OBS_DIM
+
+    @property
+    def takes_command(self) -> bool:
+        return self.obs_dim == OBS_DIM + COMMAND_DIM
+
+    @property
+    def command(self) -> np.ndarray | None:
+        """The command the block carries (the fixed forward command), None without the block."""
+        return FORWARD_COMMAND if self.takes_command else None
+
+    @classmethod
+    def from_config(cls, config: dict | None) -> ObsSpec:
+        """THE reader of a policy's observation layout (``config["obs"]``, else its architecture's dims).
+
+        Refuses a layout this project cannot build, and an action scale or default pose other than
+        the action map's: such a policy would be fed or obeyed wrongly.
+        """
+        cfg = config or {}
+        obs = cfg.get("obs") or {}
+        dims = (obs.get("obs_dim"), (cfg.get("architecture") or {}).get("obs_dim"), cfg.get("obs_dim"))
+        dim = next((int(d) for d in dims if d is not None), OBS_DIM)
+        if dim not in (OBS_DIM, OBS_DIM + COMMAND_DIM):
+            raise PolicyError(f"the policy takes {dim} observation dims; the observation builder makes {OBS_DIM} "
+                              f"(or {OBS_DIM + COMMAND_DIM} with the command block)")
+        for key, ours in (("action_scale", ACTION_SCALE), ("default_pose", robot.DEFAULT_POSE)):
+            theirs = obs.get(key)
+            if theirs is not None and (np.shape(theirs) != ours.shape or not np.allclose(theirs, ours, atol=1e-6)):
+                raise PolicyError(f"the policy was trained with {key} {list(theirs)}; the action map uses "
+                                  f"{ours.tolist()}")
+        return cls(dim)
+
+    @classmethod
+    def of(cls, policy) -> ObsSpec:
+        """The spec of a policy object (its ``config``)."""
+        return cls.from_config(getattr(policy, "config", None))
+
+    def observe(self, v_body, omega_body, quat, q, qd, last_action) -> np.ndarray:
+        """The observation (..., obs_dim) float32 from body-frame rates, orientation (w, x, y, z) and joints."""
+        return build_observation(v_body, omega_body, projected_gravity(quat), q, qd, last_action, self.command)
+
+    def complete(self, base: np.ndarray) -> np.ndarray:
+        """A 45-D observation (as telemetry logs it) with this spec's command block appended, if it has one."""
+        base = np.asarray(base, dtype=np.float32)
+        if self.command is None:
+            return base
+        z3, z12 = np.zeros(3), np.zeros(ACT_DIM)
+        block = build_observation(z3, z3, z3, robot.DEFAULT_POSE, z12, z12, self.command)[OBS_DIM:]
+        return np.concatenate([base, np.broadcast_to(block, (*base.shape[:-1], COMMAND_DIM))], axis=-1)
+
+    def zeros(self, batch: int = 1) -> np.ndarray:
+        return np.zeros((batch, self.obs_dim), dtype=np.float32)
+
+
+@dataclass
+class StepResult:
+    """One step's outcome: send ``q_des`` when ``ok``, else ``check`` says why not."""
+
+    obs: np.ndarray
+    #: raw action (12,) float32; None when the policy raised
+    action: np.ndarray | None
+    #: clamped joint targets (12,) [rad]; None unless ok
+    q_des: np.ndarray | None
+    clamped: bool
+    #: wall time of the policy call [s]
+    inference_s: float
+    check: Check
+
+    @property
+    def ok(self) -> bool:
+        return self.check.ok
+
+
+def step(policy, obs: np.ndarray, previous_q_des: np.ndarray | None) -> StepResult:
+    """Act on one observation, check the action, map it to PD targets and clamp them.
+
+    ``previous_q_des`` is the last command sent (the rate limit's reference; None: joint limits
+    only).  A policy that raises is a bad action too, never an exception: the caller must still
+    be able to send damping.
+    """
+    t0 = time.perf_counter()
+    try:
+        action = np.asarray(policy.act(obs[None, :]), dtype=np.float32).reshape(-1)
+    except Exception as exc:  # noqa: BLE001 - any failure of the policy is a bad action
+        problem = Check(SafetyEvent.NON_FINITE, f"policy raised {type(exc).__name__}: {exc}")
+        return StepResult(obs, None, None, False, 0.0, problem)
+    inference_s = time.perf_counter() - t0
+    check = safety.check_action(action)
+    if not check.ok:
+        return StepResult(obs, action, None, False, inference_s, check)
+    q_des, clamped = pd_targets(action, previous_q_des)
+    check = safety.check_finite("q_des", q_des)
+    if not check.ok:
+        return StepResult(obs, action, None, False, inference_s, check)
+    return StepResult(obs, action, q_des, clamped, inference_s, check)
+
+
+# --- the same step over a batch of robots ---------------------------------------------------------------
+def valid_actions(actions: np.ndarray) -> np.ndarray:
+    """(B,) True where a row of (B, 12) actions passes :func:`safety.check_action` (finite, within the limit)."""
+    a = np.asarray(actions, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != ACT_DIM:
+        raise PolicyError(f"the policy returned actions of shape {a.shape}, expected (batch, {ACT_DIM})")
+    return np.all(np.isfinite(a) & (np.abs(a) <= safety.ACTION_LIMIT), axis=1)
+
+
+def act_batch(act: Callable[[np.ndarray], np.ndarray], obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Checked actions (B, 12) float32 for observations (B, obs_dim), and the (B,) mask of bad rows.
+
+    A bad row (one the controller would trip on) is zeroed so the simulation stays finite; the
+    caller ends that robot's episode, as the robot would be stopped.
+    """
+    actions = np.asarray(act(obs), dtype=np.float32)
+    ok = valid_actions(actions)
+    if not ok.all():
+        actions = np.where(ok[:, None], actions, np.float32(0.0))
+    return actions, ~ok
+
+
+def pd_targets(actions: np.ndarray, previous_q_des: np.ndarray | None) -> tuple[np.ndarray, bool]:
+    """Clamped joint targets for checked actions (..., 12), and whether the clamp changed any."""
+    return safety.clamp_q_des(action_to_q_des(np.asarray(actions, dtype=np.float64)), previous_q_des)

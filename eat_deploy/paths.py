@@ -1,0 +1,65 @@
+"""Where commands write: the working directory or the path given, never the installed package.
+
+One rule (docs/calibration.md#where-commands-write): a command writes what ``--out`` names, else
+below ``./runs/<command>/`` in the working directory.  The package's own files (bundled policies,
+``calibration/data``) are read-only defaults.  A calibration a user writes is read back first:
+``./runs/calibrate/`` before the bundled ``calibration/data`` (:data:`calibration.WORK_DIR`).
+
+Every output is checked before the work starts (:func:`check_writable`), so a long fit or a
+training run never ends in an unwritable path.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from eat_deploy.errors import UserError
+
+#: the root of every command's default outputs, relative to the working directory
+RUNS = Path("runs")
+
+
+def command_dir(command: str) -> Path:
+    """The default output folder of ``eat-deploy COMMAND ...``, relative to the working directory.
+
+    ``calibrate`` -> ``runs/calibrate`` (calibration.WORK_DIR, which the calibration library also
+    reads from); ``experts`` -> ``runs/experts``.
+    """
+    return RUNS / command
+
+
+#: ``experts train``: checkpoints and logs (--runs), and the expert registry it builds (--out)
+EXPERTS_RUNS = command_dir("experts")
+EXPERTS_REGISTRY = EXPERTS_RUNS / "registry"
+
+
+def check_writable(path: Path, what: str, folder: bool = False) -> Path:
+    """``path`` (a file, or a folder with ``folder``) can be written; else one line, exit 2.
+
+    Nothing is created: the deepest existing folder on the way must take a new file (probed with
+    a temporary file, so a read-only mount fails here even for root).
+    """
+    path = Path(path)
+    full = path.absolute()
+    if full.exists() and full.is_dir() != folder:
+        kind = "a folder" if full.is_dir() else "a file"
+        raise UserError(f"cannot write the {what} to {path}: it is {kind}")
+    if not folder and full.exists():
+        try:
+            with open(full, "a"):
+                pass
+        except OSError as exc:
+            raise UserError(f"cannot write the {what} to {path}: {exc.strerror}") from None
+        return path
+    existing = full if folder else full.parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"cannot write the {what} to {path}: {existing} is a file, not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exc:
+        raise UserError(f"cannot write the {what} to {path}: {existing}: {exc.strerror}") from None
+    return path

@@ -32,9 +32,11 @@ def read_json(path: Path, what: str, error: type[ValueError]) -> object:
     """Parsed JSON of a calibration file; an unreadable or malformed file raises ``error`` with one
     line naming the file (the CLI shows it without a traceback)."""
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{path} is not UTF-8 text (byte offset {exc.start}); expected {what}") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from eat_deploy.errors import UserError
+from eat_deploy.exit_codes import ExitCode
 from eat_deploy.extras import missing_extra_message, missing_optional
 
 app = typer.Typer(
@@ -42,7 +43,7 @@ def version_string() -> str:
 def _print_version(value: bool) -> None:
     if value:
         print(version_string())
-        raise typer.Exit(0)
+        raise typer.Exit(ExitCode.OK)
 
 
 @app.callback()
@@ -63,7 +64,7 @@ COMMAND_MODULES = [
     "eat_deploy.commands.evolve",
     "eat_deploy.commands.learning",
     "eat_deploy.commands.replay", "eat_deploy.commands.calibrate",
-    "eat_deploy.commands.policy",
+    "eat_deploy.commands.policy", "eat_deploy.commands.guard",
 ]
 
 for _name in COMMAND_MODULES:
@@ -96,16 +97,19 @@ def main() -> None:
         words = command_words(sys.argv[1:])
         line = missing_extra_message(" ".join(["eat-deploy", *words]), entry, words)
         err.print(f"[bold red]error:[/] {escape(line)}", soft_wrap=True)
-        sys.exit(2)
+        sys.exit(ExitCode.USAGE)
     except UserError as exc:
         err.print(f"[bold red]error:[/] {escape(str(exc))}", soft_wrap=True)
         sys.exit(exc.exit_code)
+    except UnicodeDecodeError as exc:  # an input no command checked first (they name the file: paths.check_text)
+        err.print(f"[bold red]error:[/] an input file is not UTF-8 text ({escape(str(exc))})", soft_wrap=True)
+        sys.exit(ExitCode.USAGE)
     except ValueError as exc:  # validated-type errors (Embodiment, Terrain, ...) are user input
         err.print(f"[bold red]error:[/] {escape(str(exc))}", soft_wrap=True)
-        sys.exit(2)
+        sys.exit(ExitCode.USAGE)
     except KeyboardInterrupt:
         err.print("interrupted")
-        sys.exit(130)
+        sys.exit(ExitCode.INTERRUPTED)
 
 
 if __name__ == "__main__":

@@ -1,12 +1,16 @@
 """Options and helpers shared by the command modules (``eat_deploy/commands/*.py``).
 
 One definition per concept, so every command spells an option the same way and gives it the same
-default: ``--threads``, ``--seed``, ``--rt-priority``, ``--json``. Command modules import this
-module, never each other.
+default: ``--threads``, ``--seed``, ``--rt-priority``, ``--json``, ``--lcm-url``, ``--log``,
+``--embodiment`` / ``--morphology``. Command modules import this module, never each other.
+
+Units in help text are written "(m)", never in square brackets: rich reads those as markup and
+drops them (``tests/test_cli_conventions.py`` renders every ``--help``).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -17,6 +21,9 @@ DEFAULT_THREADS = 2
 DEFAULT_SEED = 0
 #: SCHED_FIFO priority of the processes that keep a rate (run, twin); 0 is normal scheduling
 DEFAULT_RT_PRIORITY = 0
+#: the priority docs/robot.md recommends on a shared robot laptop; ``bench loop`` measures with it
+#: (and falls back to normal scheduling, saying so, where it is not permitted)
+RECOMMENDED_RT_PRIORITY = 50
 
 Threads = Annotated[int, typer.Option("--threads", min=1, help="Worker threads (physics and torch).")]
 Seed = Annotated[int, typer.Option("--seed", help="Random seed.")]
@@ -24,3 +31,12 @@ RtPriority = Annotated[int, typer.Option(
     "--rt-priority", min=0, max=99,
     help="SCHED_FIFO priority 1-99 (0: normal scheduling); needs an rtprio limit or cap_sys_nice, never sudo -E.")]
 Json = Annotated[bool, typer.Option("--json", help="Print the result as one JSON object.")]
+LcmUrl = Annotated[str | None, typer.Option(
+    "--lcm-url", help="LCM URL; default $LCM_DEFAULT_URL, else LCM's host-only default (udpm, ttl=0). "
+    "The robot: udpm://239.255.76.67:7667?ttl=255")]
+Log = Annotated[Path | None, typer.Option(
+    "--log", help="Write every message in and out to this LCM log (lcm-logplayer compatible).")]
+EmbodimentText = Annotated[str | None, typer.Option(
+    "--embodiment", help="T,F,H in metres (torso, front tibia, hind tibia).")]
+Morphology = Annotated[Path | None, typer.Option(
+    "--morphology", help="Morphology record (JSON with an 'embodiment' key, from eat-deploy calibrate morphology).")]

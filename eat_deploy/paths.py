@@ -6,7 +6,8 @@ below ``./runs/<command>/`` in the working directory.  The package's own files (
 ``./runs/calibrate/`` before the bundled ``calibration/data`` (:data:`calibration.WORK_DIR`).
 
 Every output is checked before the work starts (:func:`check_writable`), so a long fit or a
-training run never ends in an unwritable path.
+training run never ends in an unwritable path; every text input is checked to be readable UTF-8
+(:func:`check_text`), so a wrong file is named in one line instead of a decoder's message.
 """
 
 from __future__ import annotations
@@ -62,4 +63,27 @@ def check_writable(path: Path, what: str, folder: bool = False) -> Path:
             pass
     except OSError as exc:
         raise UserError(f"cannot write the {what} to {path}: {existing}: {exc.strerror}") from None
+    return path
+
+
+def read_text(path: Path, what: str) -> str:
+    """The UTF-8 text of the input file ``path``; else one line naming the file, exit 2."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except IsADirectoryError:
+        raise UserError(f"cannot read the {what} {path}: it is a folder") from None
+    except OSError as exc:
+        raise UserError(f"cannot read the {what} {path}: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                        f"expected the {what}") from None
+
+
+def check_text(path: Path | None, what: str) -> Path | None:
+    """``path`` (None passes) is a readable UTF-8 text file: the check before a library reads it."""
+    if path is not None:
+        read_text(path, what)
     return path

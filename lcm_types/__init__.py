@@ -14,6 +14,8 @@ imports below make them available as ``lcm_types.<name>``.
 """
 
 from .cheetah_visualization_lcmt import cheetah_visualization_lcmt
+from .eat_guard_status_t import eat_guard_status_t
+from .eat_run_cmd_t import eat_run_cmd_t
 from .eat_telemetry_t import eat_telemetry_t
 from .eat_twin_control_t import eat_twin_control_t
 from .eat_twin_status_t import eat_twin_status_t
@@ -30,6 +32,8 @@ __all__ = [
     "ROBOT_TYPES",
     "TYPES_BY_FINGERPRINT",
     "cheetah_visualization_lcmt",
+    "eat_guard_status_t",
+    "eat_run_cmd_t",
     "eat_telemetry_t",
     "eat_twin_control_t",
     "eat_twin_status_t",
@@ -58,6 +62,8 @@ PROJECT_TYPES: dict[str, type] = {
     "eat_telemetry_t": eat_telemetry_t,
     "eat_twin_control_t": eat_twin_control_t,
     "eat_twin_status_t": eat_twin_status_t,
+    "eat_run_cmd_t": eat_run_cmd_t,
+    "eat_guard_status_t": eat_guard_status_t,
 }
 
 TYPES_BY_FINGERPRINT: dict[bytes, type] = {

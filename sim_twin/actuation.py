@@ -6,8 +6,14 @@ One law, two evaluators that share every piece of it:
   Python loop can call every substep;
 * :class:`NativePD`: the same law programmed into MuJoCo's actuators so that MuJoCo
   evaluates the PD at *every physics step* with no Python in the loop (the twin server's
-  hot path).  The velocity-dependent torque window (:func:`torque_window`) and the soft
-  stops are refreshed by :meth:`NativePD.update` at each controller tick.
+  hot path, and the training env's batched step: :meth:`NativePD.batched` programs the
+  per-simulation actuators of a ``mujoco.batch.Batch``).  The velocity-dependent torque
+  window (:func:`torque_window`) and the soft stops are refreshed by :meth:`NativePD.update`
+  (or :meth:`NativePD.refresh`) at each controller tick.
+
+A motor-strength factor s (the training env's randomisation of the motor torque constant)
+scales the whole law's output: s * joint_torque, i.e. the gains, the feed-forward and the
+torque window alike.
 
 Joint viscous damping and dry friction are properties of the MuJoCo joints
 (``sim_twin.model``), so they are never counted twice.
@@ -123,43 +129,73 @@ class NativePD:
     b1 = -kp, b2 = -kd (steps 1); :meth:`update` sets the force range to
     :func:`torque_window` at the current speed (steps 3-4) and swaps in the soft-stop spring
     for joints beyond a stop (step 2).  Call :meth:`update` once per controller tick.
+
+    One robot (``NativePD(model)``: arrays (12,)) or N at once (:meth:`batched`: the batch's
+    per-simulation actuator fields, command arrays (N, 12)); the code is the same, broadcast.
     """
 
-    def __init__(self, model: mujoco.MjModel, params: ActuatorParams = DEFAULT_PARAMS) -> None:
+    def __init__(self, model: mujoco.MjModel | None, params: ActuatorParams = DEFAULT_PARAMS, *,
+                 biasprm: np.ndarray | None = None, forcerange: np.ndarray | None = None) -> None:
         self.model = model
         self.params = params
-        self._range = model.actuator_forcerange  # a live view into the model
+        # live views: the model's (12, ...) fields, or a batch's (N, 12, ...) per-simulation ones
+        self._bias = model.actuator_biasprm if biasprm is None else biasprm
+        self._range = model.actuator_forcerange if forcerange is None else forcerange
         # below these speeds the window is the constant spine/motor clamp (no back-EMF effect)
         p = params
         lim = np.minimum(p.torque_limit, p.motor_limit)
         self._corner = (p.torque_per_volt * p.battery_v - lim) / (p.torque_per_volt * p.emf_per_speed) \
             if p.back_emf else np.full(12, np.inf)
-        self.set_command(np.zeros(12), np.zeros(12), np.zeros(12), np.zeros(12), np.zeros(12), enabled=False)
+        z = np.zeros(self._range.shape[:-1])
+        self.set_command(z, z, z, z, z, enabled=False)
 
-    def set_command(self, q_des, qd_des, kp, kd, tau_ff, enabled: bool = True, wimp: bool = False) -> None:
+    @classmethod
+    def batched(cls, batch, params: ActuatorParams = DEFAULT_PARAMS) -> NativePD:
+        """Program the actuators of every simulation of a ``mujoco.batch.Batch`` (fields expanded)."""
+        return cls(None, params, biasprm=batch.expand("actuator_biasprm"),
+                   forcerange=batch.expand("actuator_forcerange"))
+
+    def set_command(self, q_des, qd_des, kp, kd, tau_ff, enabled: bool = True, wimp: bool = False,
+                    strength: float | np.ndarray = 1.0) -> None:
+        """A new PD command; ``strength`` (a scalar, or per joint: broadcast like ``kp``) scales the law's output."""
         p = self.params
-        self._kp = p.kp_scale * np.asarray(kp, dtype=np.float64)
-        self._kd = p.kd_scale * np.asarray(kd, dtype=np.float64)
+        s = strength
+        self._strength = s
+        self._kp = s * (p.kp_scale * np.asarray(kp, dtype=np.float64))
+        self._kd = s * (p.kd_scale * np.asarray(kd, dtype=np.float64))
         self._q_des = np.asarray(q_des, dtype=np.float64)
-        self._ctrl = self._kp * self._q_des + self._kd * np.asarray(qd_des) + np.asarray(tau_ff)
-        self._tau_ff = np.asarray(tau_ff, dtype=np.float64)
+        self._tau_ff = s * np.asarray(tau_ff, dtype=np.float64)
+        self._ctrl = self._kp * self._q_des + self._kd * np.asarray(qd_des) + self._tau_ff
+        self._rest = self._kd * np.asarray(qd_des) + self._tau_ff  # ctrl_for: kp q_des + rest
         self.enabled, self.wimp = enabled, wimp
-        self._soft = np.zeros(12, dtype=bool)
+        self._soft = np.zeros(self._ctrl.shape, dtype=bool)
         self._window_is_static = False
         self._write_gains()
 
     def _write_gains(self) -> None:
-        m = self.model
-        kp = np.where(self._soft, robot.SOFT_STOP_KP, self._kp)
-        kd = np.where(self._soft, robot.SOFT_STOP_KD, self._kd)
-        m.actuator_biasprm[:, 1] = -kp
-        m.actuator_biasprm[:, 2] = -kd
-        self._ctrl_now = np.where(self._soft, robot.SOFT_STOP_KP * self._stop + self._tau_ff, self._ctrl) \
-            if self._soft.any() else self._ctrl
+        s = self._strength
+        if self._soft.any():
+            kp = np.where(self._soft, s * robot.SOFT_STOP_KP, self._kp)
+            kd = np.where(self._soft, s * robot.SOFT_STOP_KD, self._kd)
+            self._soft_ctrl = s * robot.SOFT_STOP_KP * self._stop + self._tau_ff
+            self._ctrl_now = np.where(self._soft, self._soft_ctrl, self._ctrl)
+        else:
+            kp, kd = self._kp, self._kd
+            self._ctrl_now = self._ctrl
+        self._bias[..., 1] = -kp
+        self._bias[..., 2] = -kd
 
-    def update(self, data: mujoco.MjData) -> None:
-        """Refresh the velocity-dependent torque window and the soft stops; write ctrl."""
-        q, qd = data.qpos[7:], data.qvel[6:]
+    def ctrl_for(self, q_des: np.ndarray) -> np.ndarray:
+        """The ctrl of the current gains, soft stops and feed-forward for another target ``q_des``.
+
+        ctrl is affine in q_des, so a blend of two targets' ctrl is the ctrl of the blended target
+        (the training env's actuation latency mixes the previous and the new target this way).
+        """
+        ctrl = self._kp * q_des + self._rest
+        return np.where(self._soft, self._soft_ctrl, ctrl) if self._soft.any() else ctrl
+
+    def refresh(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Refresh the velocity-dependent torque window and the soft stops at (q, qd); return ctrl."""
         beyond = np.abs(q) > robot.SOFT_STOP
         if beyond.any() or self._soft.any():
             if not np.array_equal(beyond, self._soft):
@@ -170,7 +206,14 @@ class NativePD:
         if not (slow and self._window_is_static):
             # above a corner speed the battery voltage narrows the window
             lo, hi = torque_window(qd, self.params, self.enabled, self.wimp)
-            self._range[:, 0] = lo
-            self._range[:, 1] = hi
+            s = self._strength
+            if not (np.ndim(s) == 0 and s == 1.0):
+                lo, hi = s * lo, s * hi
+            self._range[..., 0] = lo
+            self._range[..., 1] = hi
             self._window_is_static = slow
-        data.ctrl[:] = self._ctrl_now
+        return self._ctrl_now
+
+    def update(self, data: mujoco.MjData) -> None:
+        """Refresh the velocity-dependent torque window and the soft stops; write ctrl."""
+        data.ctrl[:] = self.refresh(data.qpos[7:], data.qvel[6:])

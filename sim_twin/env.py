@@ -9,7 +9,17 @@ simulation: one model stays in cache, which measured ~6 % faster than one model 
 simulation (``set_models``); only ``stat.meaninertia`` (a solver tolerance scale) cannot be
 expanded and is the first env's.  The env's models carry no IMU sensors (it reads none).
 The actuation law :func:`sim_twin.actuation.joint_torque` is evaluated batched in NumPy
-before *every* physics substep, exactly as :class:`sim_twin.twin.Twin` does.
+before *every* physics substep (the reference, ``EnvConfig.native_pd`` False, the task the
+bundled experts were trained on); with ``native_pd`` the same law is programmed into MuJoCo's
+actuators (:class:`sim_twin.actuation.NativePD`, as the twin does) and a policy step is one
+batched ``rollout`` call of ``decimation`` substeps, the torque window refreshed once per
+policy tick; the actuation latency is modelled in both by the PD target each substep sees.
+
+Tasks (:func:`task`): ``"v1"`` (``EnvConfig()``, ``Randomization()``): the legged_gym flat task at
+the fixed forward command, what the bundled experts were trained on.  ``"v2"``
+(:meth:`EnvConfig.v2`, :meth:`Randomization.v2`): native PD, sampled velocity commands in the
+observation (48-D), transfer randomisation (``sim_twin.randomization``) and gait terms (swing
+clearance scaled to the tibia, foot slip, a trot-like contact pattern, stand still on zero).
 
 Contacts are read kinematically (flat ground at z = 0): a foot is in contact when its sphere
 centre is within ``contact_margin`` of the ground, the trunk touches when the lowest corner
@@ -25,14 +35,16 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import mujoco
 import mujoco.batch
 import numpy as np
 
+from sim_twin import estimator as robot_estimator
 from sim_twin import kinematics, robot
-from sim_twin.actuation import joint_torque
+from sim_twin import randomization as rnd
+from sim_twin.actuation import NativePD, joint_torque
 from sim_twin.embodiment import PAPER_STOCK, Embodiment
 from sim_twin.model import TRUNK_GEOM, build_model
 from sim_twin.policy_io import (
@@ -44,7 +56,9 @@ from sim_twin.policy_io import (
     build_observation,
     projected_gravity,
 )
+from sim_twin.randomization import Randomization
 from sim_twin.terrain import FLAT
+from sim_twin.twin import SensorNoise
 
 #: rapid-locomotion Mini Cheetah reward scales (legged_gym, Rudin et al. 2021); multiplied by dt inside
 REWARD_SCALES = {
@@ -65,6 +79,22 @@ REWARD_SCALES = {
     # optional, off by default (the committed experts were trained without it): squared
     # horizontal speed of feet in contact, against the shuffling gait (docs/experts.md)
     "feet_slip": 0.0,
+}
+#: task v2's reward scales (multiplied by dt inside); docs/experts.md, "Training environment", gives the reasons
+REWARD_SCALES_V2 = {
+    **{k: v for k, v in REWARD_SCALES.items() if k not in ("heading", "feet_slip")},
+    "feet_air_time": 1.0,  # legged_gym's term, target EnvConfig.air_time_target (0.25 s in v2)
+    # off: the yaw-rate command sets the heading, tracking_ang_vel holds it
+    "heading": 0.0,
+    # squared horizontal speed of the feet in contact [(m/s)^2]
+    "feet_slip": -0.4,
+    # per touchdown, exp(-((apex / target - 1) / sigma)^2) with target = clearance_ratio x tibia
+    "feet_clearance": 2.0,
+    # diagonal pairs in phase, the pairs in antiphase (1 for a trot), while the command moves
+    "trot": 0.5,
+    # under the zero command: squared joint speeds [(rad/s)^2], and the base's horizontal speed [m/s]
+    "stand_still": -0.005,
+    "stand_drift": -2.0,
 }
 #: legged_gym noise scales, per observation block (multiplied by the block's obs scale)
 OBS_NOISE = np.concatenate([np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05),
@@ -93,34 +123,6 @@ def soft_joint_limits(soft: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class Randomization:
-    """Domain randomisation amplitudes (project defaults after legged_gym; see docs/experts.md).
-
-    Each range is (centre - a, centre + a); ``noisy()`` doubles every amplitude a, which is
-    the EAT paper's "noisy" evaluation setting.
-    """
-
-    friction: tuple[float, float] = (0.5, 1.25)  # ground friction (the ground geom has priority)
-    added_mass: tuple[float, float] = (-1.0, 1.0)  # kg on the trunk
-    push_interval_s: float = 15.0
-    push_vel: float = 1.0  # base xy velocity set to U(-v, v) [m/s]; 0 disables pushes
-    enabled: bool = True
-
-    def noisy(self) -> Randomization:
-        def wide(r):
-            c, a = (r[0] + r[1]) / 2, (r[1] - r[0]) / 2
-            return (c - 2 * a, c + 2 * a)
-
-        lo, hi = wide(self.friction)
-        return replace(self, friction=(max(lo, 0.05), hi), added_mass=wide(self.added_mass),
-                       push_vel=2 * self.push_vel)
-
-    @classmethod
-    def off(cls) -> Randomization:
-        return cls(enabled=False, push_vel=0.0)
-
-
-@dataclass(frozen=True)
 class EnvConfig:
     """Task settings (legged_gym flat task, rapid-locomotion Mini Cheetah column)."""
 
@@ -140,6 +142,30 @@ class EnvConfig:
     observe_command: bool = False
     contact_margin: float = 0.004  # foot sphere within this of the ground counts as contact [m]
     nthread: int = 2
+    #: the policy's base linear velocity: "cheater" (ground truth) or "robot" (the robot's estimator,
+    #: sim_twin.estimator, updated every physics step from the IMU and joints; docs/twin.md)
+    estimator: str = "cheater"
+    # --- task v2 (EnvConfig.v2()); these defaults are task v1, the bundled experts' ---
+    #: PD in MuJoCo's actuators (NativePD), one batched rollout call per policy step
+    native_pd: bool = False
+    #: sample (vx, vy, yaw rate) per episode, resampled every command_resample_s (else the fixed command)
+    sample_commands: bool = False
+    command_ranges: tuple = ((-0.3, 1.0), (-0.3, 0.3), (-1.0, 1.0))  # [m/s], [m/s], [rad/s]
+    command_resample_s: float = 10.0  # legged_gym resampling_time
+    zero_command_share: float = 0.2  # share of command draws that are exactly zero (stand still)
+    #: a command below these (|v_xy| [m/s], |yaw rate| [rad/s]) counts as zero: stand-still terms on, gait terms off
+    standing_below: tuple = (0.1, 0.1)
+    air_time_target: float = 0.5  # legged_gym's feet_air_time offset [s]
+    clearance_ratio: float = 0.25  # swing-apex target above the ground = ratio x the leg's tibia
+    clearance_sigma: float = 0.5  # relative width of the apex reward
+
+    @classmethod
+    def v2(cls, **overrides) -> EnvConfig:
+        """Task v2: native PD, sampled velocity commands observed (48-D), legged_gym's tracking sigma and the
+        gait terms of :data:`REWARD_SCALES_V2`; ``overrides`` replace any field (e.g. ``episode_s``)."""
+        v2 = dict(native_pd=True, sample_commands=True, observe_command=True, tracking_sigma=0.25,
+                  air_time_target=0.25, reward_scales=dict(REWARD_SCALES_V2))
+        return cls(**{**v2, **overrides})
 
     @property
     def policy_dt(self) -> float:
@@ -151,6 +177,19 @@ class EnvConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+TASKS = ("v1", "v2")
+
+
+def task(name: str = "v1") -> tuple[EnvConfig, Randomization]:
+    """The env config and randomisation of a named task: ``"v1"``, the bundled experts' (legged_gym flat
+    task at the fixed forward command), or ``"v2"`` (transfer randomisation, velocity commands, gait terms)."""
+    if name == "v1":
+        return EnvConfig(), Randomization()
+    if name == "v2":
+        return EnvConfig.v2(), Randomization.v2()
+    raise ValueError(f"unknown task {name!r}; known: {', '.join(TASKS)}")
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -170,10 +209,34 @@ def _check_torque_actuators(m: mujoco.MjModel) -> None:
                            "LeggedEnv applies joint_torque through ctrl and would be wrong")
 
 
+def latency_weights(latency_s: np.ndarray, dt: float, decimation: int, depth: int) -> np.ndarray:
+    """(N, decimation, depth): the share of each substep during which the target of each past tick is in force.
+
+    Tick j (0 the current one, issued at the start of this policy step; ``depth - 1`` the oldest kept)
+    took effect ``latency_s`` after it was issued and holds until the next tick's target takes effect.
+    A substep straddling a switch gets the time-weighted mix of the two targets: the PD law is affine
+    in the target, so that is the substep's mean PD torque, and latencies are not rounded to dt.
+    """
+    lat = np.asarray(latency_s, dtype=np.float64).reshape(-1, 1)
+    tick = dt * decimation
+    start = np.arange(decimation) * dt - lat  # substep start, in the time frame of the issued targets
+    end = start + dt
+    j = np.arange(depth)
+    lo = np.where(j == depth - 1, -np.inf, -j * tick)  # tick j's target is in force on [lo_j, hi_j)
+    hi = np.where(j == 0, np.inf, -(j - 1) * tick)
+    overlap = np.minimum(end[..., None], hi) - np.maximum(start[..., None], lo)
+    return np.clip(overlap, 0.0, None) / dt
+
+
 def yaw_of(q: np.ndarray) -> np.ndarray:
     """Yaw angle of (N, 4) w, x, y, z quaternions [rad]."""
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def clearance_reward(apex: np.ndarray, target: np.ndarray, sigma: float) -> np.ndarray:
+    """exp(-((apex / target - 1) / sigma)^2): 1 at the swing-apex target, relative so that it scales with the tibia."""
+    return np.exp(-(((apex / target) - 1.0) / sigma) ** 2)
 
 
 class LeggedEnv:
@@ -226,6 +289,26 @@ class LeggedEnv:
         self.kp = np.full(ACT_DIM, cfg.kp)
         self.kd = np.full(ACT_DIM, cfg.kd)
         self._zeros12 = np.zeros((n, ACT_DIM))
+        # per-episode actuation and sensor errors (sim_twin.randomization), drawn at each reset
+        self.latency_s = np.zeros(n)
+        self.strength = np.ones((n, ACT_DIM))
+        self.kp_env = np.tile(self.kp, (n, 1))  # the gains each robot's joints apply
+        self.kd_env = np.tile(self.kd, (n, 1))
+        self.joint_offset = np.zeros((n, ACT_DIM))
+        self.gyro_bias = np.zeros((n, 3))
+        self.gravity_tilt = np.zeros((n, 2))
+        #: PD targets of the last ``latency_depth`` policy ticks, newest first (the latency pipeline)
+        self.latency_depth = int(math.ceil(rand.max_latency_s / cfg.policy_dt - 1e-9)) + 1
+        self.q_des_history = np.tile(robot.DEFAULT_POSE, (self.latency_depth, n, 1))
+        self._latency_w = latency_weights(self.latency_s, cfg.dt, cfg.decimation, self.latency_depth)
+        self.pd = NativePD.batched(self.batch) if cfg.native_pd else None
+        self._force = self.batch.bind("actuator_force") if cfg.native_pd else None
+        # velocity commands: fixed (the ``command`` argument, or the forward command), or sampled
+        self.fixed_command = command is not None or not cfg.sample_commands
+        self.command_every = max(1, int(round(cfg.command_resample_s / cfg.policy_dt)))
+        # gait: swing apex per foot since lift-off, and its target (clearance_ratio x the leg's tibia)
+        self.swing_apex = np.zeros((n, 4))
+        self.clearance_target = cfg.clearance_ratio * self._shanks
         self.scales = {k: v * cfg.policy_dt for k, v in cfg.reward_scales.items() if v != 0.0}
         self.push_every = (int(round(rand.push_interval_s / cfg.policy_dt))
                            if rand.enabled and rand.push_vel > 0 else 0)
@@ -234,15 +317,16 @@ class LeggedEnv:
         self.last_actions = np.zeros((n, ACT_DIM))
         self.last_qd = np.zeros((n, ACT_DIM))
         self.feet_air_time = np.zeros((n, 4))
-        self.last_feet_xy = np.full((n, 4, 2), np.nan)
         self.last_contacts = np.zeros((n, 4), dtype=bool)
         self.contacts = np.zeros((n, 4), dtype=bool)
         self.episode_length = np.zeros(n, dtype=np.int64)
         self.episode_sums = {k: np.zeros(n) for k in self.scales}
         self.torques = np.zeros((n, ACT_DIM))
         self.total_steps = 0
-        #: set to a list to record the torque of every substep (benchmarks, replay)
+        #: set to a list to record the ctrl of every substep (benchmarks, replay): the joint torques in the
+        #: reference path, NativePD's affine ctrl (kp q_des term, gains in the actuators) with native_pd
         self.ctrl_log: list | None = None
+        self._init_estimator()
         self.reset()
 
     # --- models -------------------------------------------------------------------------
@@ -255,6 +339,8 @@ class LeggedEnv:
         fric = self.rng.uniform(*r.friction, n) if r.enabled else np.full(n, FLAT.friction)
         mass = self.rng.uniform(*r.added_mass, n) if r.enabled else np.zeros(n)
         self.friction, self.added_mass = fric, mass
+        half = np.asarray(r.payload_offset, dtype=np.float64) if r.enabled else np.zeros(3)
+        self.payload_offset = np.stack([rnd.uniform(self.rng, -a, a, n) for a in half], axis=1)  # (N, 3)
         for i, e in enumerate(self.embodiments):
             if e not in cache:
                 cache[e] = build_model(e, FLAT, self.cfg.dt, imu=False)
@@ -262,13 +348,15 @@ class LeggedEnv:
             m = copy.copy(cache[e])
             floor = m.geom("floor").id
             m.geom_friction[floor, 0] = fric[i]
-            m.body_mass[m.body("trunk").id] += mass[i]
+            rnd.add_point_mass(m, m.body("trunk").id, mass[i], self.payload_offset[i])
             self.models.append(m)
 
     def _expand_per_env_fields(self) -> None:
         """Write each env's values of every model field that differs between the envs."""
         shapes = list({e: m for e, m in zip(self.embodiments, self.models, strict=True)}.values())
         names = {"geom_friction", "body_mass"}  # randomised per env
+        if np.any(self.payload_offset):
+            names |= {"body_ipos", "body_inertia", "body_iquat"}  # the payload moves the trunk's CoM
         for name in mujoco.batch.MODEL_FIELDS:
             if "." in name:
                 continue  # opt.*: the builder sets them identically for every shape
@@ -301,11 +389,44 @@ class LeggedEnv:
         self.last_actions[ids] = 0.0
         self.last_qd[ids] = 0.0
         self.feet_air_time[ids] = 0.0
-        self.last_feet_xy[ids] = np.nan
         self.last_contacts[ids] = False
+        self.swing_apex[ids] = 0.0
         self.episode_length[ids] = 0
+        self._draw_episode(ids)
+        if not self.fixed_command:
+            self.command[ids] = self.sample_commands(k)
         for v in self.episode_sums.values():
             v[ids] = 0.0
+        self._reset_estimator(ids)
+
+    def _draw_episode(self, ids: np.ndarray) -> None:
+        """This episode's latency, motor strength, gains and sensor biases (sim_twin.randomization)."""
+        d = rnd.draw_episode(self.rand, self.rng, len(ids))
+        self.latency_s[ids] = d.latency_s
+        self.strength[ids] = d.strength
+        self.kp_env[ids] = self.kp * d.kp_scale
+        self.kd_env[ids] = self.kd * d.kd_scale
+        self.joint_offset[ids] = d.joint_offset
+        self.gyro_bias[ids] = d.gyro_bias
+        self.gravity_tilt[ids] = d.gravity_tilt
+        self.q_des_history[:, ids] = robot.DEFAULT_POSE  # the stand hands over at the default pose
+        if self.latency_depth > 1:
+            self._latency_w[ids] = latency_weights(d.latency_s, self.cfg.dt, self.cfg.decimation,
+                                                   self.latency_depth)
+        self._unit_strength = bool(np.all(self.strength == 1.0))
+
+    def sample_commands(self, k: int) -> np.ndarray:
+        """k velocity commands (vx, vy, yaw rate), uniform in ``command_ranges``; a share exactly zero."""
+        cfg = self.cfg
+        cmd = np.stack([self.rng.uniform(lo, hi, k) for lo, hi in cfg.command_ranges], axis=1)
+        zero = self.rng.random(k) < cfg.zero_command_share
+        cmd[zero] = 0.0
+        return cmd
+
+    def standing(self) -> np.ndarray:
+        """(N,) True where the command counts as zero (``standing_below``)."""
+        v, w = self.cfg.standing_below
+        return (np.linalg.norm(self.command[:, :2], axis=1) < v) & (np.abs(self.command[:, 2]) < w)
 
     # --- observation ------------------------------------------------------------------------
     def base_state(self) -> dict[str, np.ndarray]:
@@ -329,28 +450,138 @@ class LeggedEnv:
             "pos": pos,
             "rot": rot,
             "feet": pos[:, None, :] + np.einsum("nij,nkj->nki", rot, feet_body),
+            "feet_body": feet_body,
         }
 
+    def sensed(self, s: dict) -> dict:
+        """``s`` as the robot's sensors report it: joint offsets on q, gyro bias and noise, a tilted and
+        noisy gravity vector (sim_twin.randomization); ``s`` itself when there are none."""
+        r = self.rand
+        if not r.enabled or not (r.joint_offset or r.gyro_bias or r.gravity_tilt or r.gyro_noise or r.gravity_noise):
+            return s
+        out = dict(s)
+        out["q"] = s["q"] + self.joint_offset
+        omega = s["omega_body"] + self.gyro_bias
+        g = rnd.tilt(s["gravity"], self.gravity_tilt) if r.gravity_tilt else s["gravity"]
+        if r.gyro_noise:
+            omega = omega + self.rng.normal(0.0, r.gyro_noise, omega.shape)
+        if r.gravity_noise:
+            g = g + self.rng.normal(0.0, r.gravity_noise, g.shape)
+        out["omega_body"], out["gravity"] = omega, g
+        return out
+
     def observe(self, s: dict | None = None) -> np.ndarray:
-        s = s or self.base_state()
-        obs = build_observation(s["v_body"], s["omega_body"], s["gravity"], s["q"], s["qd"], self.actions,
-                                self.command if self.cfg.observe_command else None)
+        s = self.sensed(s or self.base_state())
+        obs = build_observation(self._estimated_base_lin_vel(s), s["omega_body"], s["gravity"], s["q"], s["qd"],
+                                self.actions, self.command if self.cfg.observe_command else None)
         if self.cfg.obs_noise > 0:
             noise = OBS_NOISE if not self.cfg.observe_command else np.concatenate([OBS_NOISE, np.zeros(3)])
             obs = obs + (self.cfg.obs_noise * noise * self.rng.uniform(-1, 1, obs.shape)).astype(np.float32)
         return obs
 
+    # --- the robot's state estimator (sim_twin.estimator) ---------------------------------------
+    def _init_estimator(self) -> None:
+        kind = robot_estimator.check_kind(self.cfg.estimator)
+        self.estimator = (None if kind == "cheater" else
+                          robot_estimator.StateEstimator(self._hips, self._shanks, dt=self.cfg.dt,
+                                                         legs_one_tick_late=False))
+        self.imu_noise = SensorNoise()
+
+    def _reset_estimator(self, ids: np.ndarray) -> None:
+        """A reset env's estimator starts afresh, as the robot's at start-up (zero velocity until its next update)."""
+        if self.estimator is not None:
+            self.estimator.reset(ids)
+
+    def _imu_reading(self, v_before: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The IMU sample after a physics step (quat w, x, y, z; gyro; accelerometer, body frame).
+
+        The accelerometer reads the step's acceleration minus gravity, (v - v_before) / dt, exact for
+        MuJoCo's integration; noise is the twin's ``SensorNoise`` times ``obs_noise``.
+        """
+        quat = self.qpos[:, 3:7].copy()
+        rot = _quat_to_mat(quat)
+        a_world = (self.qvel[:, :3] - v_before) / self.cfg.dt
+        a_world[:, 2] += robot_estimator.GRAVITY
+        acc = np.einsum("nji,nj->ni", rot, a_world)
+        gyro = self.qvel[:, 3:6].copy()
+        level, noise = self.cfg.obs_noise, self.imu_noise
+        if level > 0:
+            n = self.num_envs
+            quat += self.rng.normal(0.0, level * noise.quat, (n, 4))
+            quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+            gyro += self.rng.normal(0.0, level * noise.gyro, (n, 3))
+            acc += self.rng.normal(0.0, level * noise.acc, (n, 3))
+        return quat, gyro, acc
+
+    def _estimator_substep(self, v_before: np.ndarray | None) -> None:
+        """One estimator update from the IMU and joints after a physics step (nothing in cheater mode)."""
+        if self.estimator is not None:
+            quat, gyro, acc = self._imu_reading(v_before)
+            self.estimator.update(quat, gyro, acc, self.qpos[:, 7:], self.qvel[:, 6:])
+
+    def _estimated_base_lin_vel(self, s: dict) -> np.ndarray:
+        """What the policy observes as body-frame linear velocity: the estimate, or ground truth."""
+        if self.estimator is None:
+            return s["v_body"]
+        return self.estimator.v_body
+
     # --- physics ------------------------------------------------------------------------------
     def physics(self, q_des: np.ndarray) -> None:
-        """``decimation`` substeps, the actuation law before each."""
-        for _ in range(self.cfg.decimation):
-            tau = joint_torque(self.qpos[:, 7:], self.qvel[:, 6:], q_des, self._zeros12, self.kp, self.kd,
+        """``decimation`` substeps toward the PD targets ``q_des`` (N, 12), each after its actuation latency."""
+        if self.latency_depth > 1:
+            self.q_des_history[1:] = self.q_des_history[:-1]
+        self.q_des_history[0] = q_des
+        if self.pd is not None:
+            self._physics_native(q_des)
+        else:
+            self._physics_reference(q_des)
+
+    def _substep_targets(self, k: int) -> np.ndarray:
+        """The PD target (N, 12) substep k sees through the latency pipeline."""
+        return np.einsum("nj,jnc->nc", self._latency_w[:, k], self.q_des_history)
+
+    def _physics_reference(self, q_des: np.ndarray) -> None:
+        """:func:`joint_torque` in NumPy before every substep (explicit kd): the reference."""
+        for k in range(self.cfg.decimation):
+            target = q_des if self.latency_depth == 1 else self._substep_targets(k)
+            tau = joint_torque(self.qpos[:, 7:], self.qvel[:, 6:], target, self._zeros12, self.kp_env, self.kd_env,
                                self._zeros12)
+            if not self._unit_strength:
+                tau = tau * self.strength
             self.ctrl[:] = tau
             if self.ctrl_log is not None:
                 self.ctrl_log.append(tau)
+            v_before = self.qvel[:, :3].copy() if self.estimator is not None else None
             self.batch.step()
+            self._estimator_substep(v_before)
         self.torques = tau
+
+    def _physics_native(self, q_des: np.ndarray) -> None:
+        """The law in MuJoCo's actuators (:class:`NativePD`, kd implicit), one rollout of ``decimation`` substeps.
+
+        Gains, soft stops and the speed-dependent torque window are set at the tick; ctrl per substep carries
+        the target through the latency pipeline (ctrl is affine in the target).  With the robot's estimator on,
+        the substeps run one call each, since the estimator reads every substep.
+        """
+        pd, cfg = self.pd, self.cfg
+        pd.set_command(q_des, self._zeros12, self.kp_env, self.kd_env, self._zeros12, strength=self.strength)
+        ctrl_now = pd.refresh(self.qpos[:, 7:], self.qvel[:, 6:])
+        if self.latency_depth == 1:
+            seq = np.broadcast_to(ctrl_now[:, None, :], (self.num_envs, cfg.decimation, ACT_DIM))
+        else:
+            ctrls = np.stack([ctrl_now] + [pd.ctrl_for(h) for h in self.q_des_history[1:]])
+            seq = np.einsum("nkj,jnc->nkc", self._latency_w, ctrls)
+        if self.ctrl_log is not None:
+            self.ctrl_log.extend(np.array(seq[:, k]) for k in range(cfg.decimation))
+        if self.estimator is None:
+            self.batch.rollout(cfg.decimation, control=seq, record=())
+        else:
+            for k in range(cfg.decimation):
+                self.ctrl[:] = seq[:, k]
+                v_before = self.qvel[:, :3].copy()
+                self.batch.step()
+                self._estimator_substep(v_before)
+        self.torques = self._force.copy()
 
     def foot_contacts(self, s: dict) -> np.ndarray:
         return s["feet"][:, :, 2] < robot.FOOT_RADIUS + self.cfg.contact_margin
@@ -384,6 +615,11 @@ class LeggedEnv:
             if push.any():
                 ids = np.nonzero(push)[0]
                 self.qvel[ids, :2] = self.rng.uniform(-self.rand.push_vel, self.rand.push_vel, (len(ids), 2))
+        if not self.fixed_command:
+            again = (self.episode_length % self.command_every == 0) & ~done
+            if again.any():
+                ids = np.nonzero(again)[0]
+                self.command[ids] = self.sample_commands(len(ids))
         obs = self.observe(s)
         ids = np.nonzero(done)[0]
         if len(ids):
@@ -413,23 +649,41 @@ class LeggedEnv:
             "base_height": (s["pos"][:, 2] - self.height_target) ** 2,
             "heading": yaw_of(s["quat"]) ** 2,  # resets start at yaw 0
         }
-        feet_xy = s["feet"][:, :, :2]
-        slip = np.sum((feet_xy - self.last_feet_xy) ** 2, axis=2) / cfg.policy_dt**2
-        terms["feet_slip"] = np.sum(np.nan_to_num(slip) * self.contacts, axis=1)
-        self.last_feet_xy = feet_xy.copy()
+        contact = self.contacts
+        foot_v = self.foot_velocities(s)
+        terms["feet_slip"] = np.sum(np.sum(foot_v[:, :, :2] ** 2, axis=2) * contact, axis=1)
         lo, hi = soft_joint_limits(cfg.soft_dof_pos_limit)
         q = s["q"]
         terms["dof_pos_limits"] = np.sum(np.clip(q - hi, 0, None) + np.clip(lo - q, 0, None), axis=1)
-        # feet air time: reward (t_air - 0.5) at first contact, only with a moving command
-        contact = self.contacts
+        # feet air time: reward (t_air - target) at first contact, only with a moving command
+        moving = ~self.standing()
         filt = contact | self.last_contacts
         self.last_contacts = contact.copy()
         first = (self.feet_air_time > 0) & filt
         self.feet_air_time += cfg.policy_dt
-        air = np.sum((self.feet_air_time - 0.5) * first, axis=1)
-        terms["feet_air_time"] = air * (np.linalg.norm(cmd[:, :2], axis=1) > 0.1)
+        air = np.sum((self.feet_air_time - cfg.air_time_target) * first, axis=1)
+        terms["feet_air_time"] = air * moving
         self.feet_air_time *= ~filt
+        # swing clearance: the highest point of each swing, rewarded at its touchdown
+        height = s["feet"][:, :, 2] - robot.FOOT_RADIUS
+        self.swing_apex = np.where(contact, self.swing_apex, np.maximum(self.swing_apex, height))
+        apex = clearance_reward(self.swing_apex, self.clearance_target, cfg.clearance_sigma)
+        terms["feet_clearance"] = np.sum(apex * first, axis=1) * moving
+        self.swing_apex *= ~filt
+        # trot: diagonal pairs (FR-HL, FL-HR) in phase, the two pairs in antiphase
+        c = contact
+        terms["trot"] = ((c[:, 0] == c[:, 3]).astype(float) + (c[:, 1] == c[:, 2]) + (c[:, 0] != c[:, 1])) / 3 * moving
+        still = ~moving
+        terms["stand_still"] = np.sum(s["qd"] ** 2, axis=1) * still
+        terms["stand_drift"] = np.linalg.norm(v[:, :2], axis=1) * still
         return terms
+
+    def foot_velocities(self, s: dict) -> np.ndarray:
+        """World velocities (N, 4, 3) of the foot centres: the base's, its rotation, and the legs' J(q) qd."""
+        rel = np.cross(s["omega_body"][:, None, :], s["feet_body"]) + kinematics.foot_velocity(
+            s["q"], s["qd"], self._shanks)
+        v_world = np.einsum("nij,nj->ni", s["rot"], s["v_body"])
+        return v_world[:, None, :] + np.einsum("nij,nkj->nki", s["rot"], rel)
 
     def compute_reward(self, s: dict) -> tuple[np.ndarray, dict]:
         terms = self.reward_terms(s)
@@ -447,4 +701,5 @@ class LeggedEnv:
         return self.rng.normal(0.0, scale, (self.num_envs, ACT_DIM))
 
 
-__all__ = ["EnvConfig", "LeggedEnv", "Randomization", "REWARD_SCALES", "base_height_target"]
+__all__ = ["EnvConfig", "LeggedEnv", "Randomization", "REWARD_SCALES", "REWARD_SCALES_V2", "TASKS",
+           "base_height_target", "clearance_reward", "latency_weights", "task"]

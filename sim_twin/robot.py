@@ -65,6 +65,10 @@ MOTOR_KT = 0.05
 MOTOR_R = 0.173
 BATTERY_V = 24.0
 MOTOR_TAU_MAX = 3.0  # rotor side
+#: no-load joint speed at BATTERY_V [rad/s], per joint: the speed at which the back-EMF (2 Kt N qd,
+#: Cheetah-Software's ``ActuatorModel``, sim_twin.actuation) reaches the battery voltage: 40 rad/s at
+#: abad and hip, 25.7 at the knee
+NO_LOAD_SPEED = BATTERY_V / (2.0 * MOTOR_KT * GEAR_RATIO)
 JOINT_DAMPING = 0.01
 JOINT_DRY_FRICTION = 0.2
 

@@ -1,6 +1,7 @@
 """The twin's LCM face: publishes what the Mini Cheetah publishes, accepts what it accepts.
 
-Channels (docs/protocol.md): ``leg_control_data``, ``state_estimator`` and
+Channels (docs/protocol.md): ``leg_control_data``, ``state_estimator`` (the robot's estimate or,
+in cheater mode, ground truth: :mod:`sim_twin.estimator`) and
 ``leg_control_command`` (the command actually applied) every 2 ms, ``microstrain`` every
 1 ms, ``main_cheetah_visualization`` at ~60 Hz and ``eat_twin_status`` at 10 Hz.  It listens
 on ``spi_debug_cmd`` exactly as the stock ``MiniCheetahSpi_Controller`` does: each 500 Hz
@@ -87,7 +88,11 @@ def _every(period: float, dt: float) -> int:
 class TwinServer:
     """Runs a :class:`Twin` behind the Mini Cheetah's LCM channels."""
 
-    def __init__(self, twin: Twin, lc: lcm.LCM, record: Path | None = None) -> None:
+    def __init__(self, twin: Twin, lc: lcm.LCM, record: Path | None = None, estimator: str | None = None) -> None:
+        """``estimator``: what ``state_estimator`` carries, ``"robot"`` (the robot's estimate) or
+        ``"cheater"`` (ground truth); None keeps the twin's setting (:class:`sim_twin.twin.Twin`)."""
+        if estimator is not None and estimator != twin.estimator:
+            twin.set_estimator(estimator)
         self.twin = twin
         self.lc = lc
         self.stats = ServerStats()

@@ -3,6 +3,11 @@
 :class:`Twin` knows nothing about LCM (that is :mod:`sim_twin.server`).  It evaluates the
 actuation law at *every physics step* from the latest command (after an optional command
 latency), and reports readings with the robot's semantics (see :class:`RobotState`).
+
+``estimator`` chooses what the body-state fields of :meth:`Twin.state` (``state_estimator`` on LCM)
+hold: ``"robot"``, the robot's own estimate (:mod:`sim_twin.estimator`, updated at every controller tick
+from the twin's IMU sample and joint readings), or ``"cheater"``, ground truth (Cheetah-Software's
+cheater mode).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from dataclasses import dataclass, field, replace
 import mujoco
 import numpy as np
 
+from sim_twin import estimator as robot_estimator
 from sim_twin import kinematics, robot
 from sim_twin.actuation import DEFAULT_PARAMS, ActuatorParams, NativePD
 from sim_twin.embodiment import STOCK, Embodiment
@@ -28,6 +34,9 @@ FALL_TILT = 1.0
 TWIN_DT = 0.00025
 #: the robot's controller / SPI tick [s]: commands are taken and the torque window refreshed
 CONTROL_TICK = 0.002
+#: what ``state_estimator`` carries unless told otherwise (docs/twin.md: the bundled policies were
+#: trained on ground truth)
+DEFAULT_ESTIMATOR = "cheater"
 
 
 @dataclass
@@ -107,8 +116,11 @@ class Twin:
         joint_damping: float | np.ndarray | None = None,
         joint_friction: float | np.ndarray | None = None,
         fixed_base: bool = False,
+        estimator: str = DEFAULT_ESTIMATOR,
     ) -> None:
-        """``fixed_base``: the trunk held on a stand, feet clear (sim_twin.model.build_spec)."""
+        """``fixed_base``: the trunk held on a stand, feet clear (sim_twin.model.build_spec).
+        ``estimator``: ``"robot"`` or ``"cheater"`` (module docstring)."""
+        self.estimator = robot_estimator.check_kind(estimator)
         self.fixed_base = fixed_base
         self.joint_damping = joint_damping
         self.joint_friction = joint_friction
@@ -169,6 +181,36 @@ class Twin:
         self._unyaw_rot = _rotation(self._unyaw)
         x0, y0 = self.data.qpos[:2]
         self._pos0 = self._unyaw_rot @ np.array([x0, y0, 0.0])  # the start point, estimator frame
+        self._imu_samples: dict[bool, tuple[int, np.ndarray]] = {}  # late -> (physics step, sample)
+        self._start_estimator()
+
+    # --- the robot's state estimator ---------------------------------------------------------
+    def set_estimator(self, kind: str) -> None:
+        """Switch what :meth:`state` reports (``"robot"`` or ``"cheater"``); a robot estimator starts afresh."""
+        self.estimator = robot_estimator.check_kind(kind)
+        self._start_estimator()
+
+    def _start_estimator(self) -> None:
+        """A fresh estimator, as at the robot's start-up, updated once from the current readings."""
+        self._estimate = None
+        if self.estimator != "robot":
+            self._robot_estimator = None
+            return
+        self._robot_estimator = robot_estimator.StateEstimator(
+            self.embodiment.hip_positions(), self.embodiment.shanks, dt=self._control_every * self.dt)
+        self._estimator_tick()
+
+    def _estimator_tick(self) -> None:
+        """One controller tick of the robot's estimator: this instant's IMU sample and joint readings."""
+        imu = self.imu()
+        d, noise = self.data, self.noise
+        q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
+        if noise is not None:
+            q += self.rng.normal(0.0, noise.joint_q, 12)
+            qd += self.rng.normal(0.0, noise.joint_qd, 12)
+        p, v = kinematics.foot_state(q, qd, self._shanks)
+        est = self._robot_estimator.update_legs(imu[:4], imu[7:10], imu[10:], p, v)
+        self._estimate = {k: val[0].copy() for k, val in vars(est).items()}
 
     # --- commands ------------------------------------------------------------------------
     def set_command(self, command: JointCommand) -> None:
@@ -205,6 +247,8 @@ class Twin:
             mujoco.mj_step(self.model, d, nstep=k)
             self.physics_steps += k
             n -= k
+            if self._robot_estimator is not None and self.physics_steps % every == 0:
+                self._estimator_tick()
 
     @property
     def time(self) -> float:
@@ -232,6 +276,12 @@ class Twin:
         # tau_ff + kp (q_des - q) + kd (qd_des - qd), the constant part cached per command
         tau_est = self._tau_bias - c.kp * q - c.kd * qd if c.enabled else np.zeros(12)
         p, v = kinematics.foot_state(q, qd, self._shanks)
+        est = self._estimate
+        if est is not None:  # the robot's estimate at the last controller tick
+            return RobotState(q=q, qd=qd, p=np.array(p), v=np.array(v), tau_est=tau_est, acc=acc,
+                              position=est["position"], v_world=est["v_world"], v_body=est["v_body"],
+                              rpy=est["rpy"], omega_body=est["omega_body"], omega_world=est["omega_world"],
+                              quat=est["quat"])
         return RobotState(
             q=q,
             qd=qd,
@@ -255,7 +305,12 @@ class Twin:
         MuJoCo's IMU sensors are read at one instant, the state before the last physics step
         (as after any ``mj_step``); one slice of ``sensordata`` holds quat, rates and acc.
         ``late``: the sample of one IMU period (``robot.IMU_PERIOD``) ago, from the delayed copies.
+        One instant has one sample: a second read at the same physics step returns the same noisy
+        values (the estimator and the ``microstrain`` channel see the same sample).
         """
+        cached = self._imu_samples.get(late)
+        if cached is not None and cached[0] == self.physics_steps:
+            return cached[1].copy()
         adr = self._imu_late_adr if late else self._imu_adr
         s = self.data.sensordata[adr:adr + 10]
         out = np.empty(13)
@@ -267,7 +322,8 @@ class Twin:
             out[7:10] += self.rng.normal(0.0, self.noise.gyro, 3)
             out[10:] += self.rng.normal(0.0, self.noise.acc, 3)
         out[4:7] = quat_to_rpy(out[:4])
-        return out
+        self._imu_samples[late] = (self.physics_steps, out)
+        return out.copy()
 
     # --- ground truth --------------------------------------------------------------------------
     @property
@@ -292,7 +348,7 @@ class Twin:
         """A fresh twin with the same shape and terrain and some parameters replaced."""
         args = dict(embodiment=self.embodiment, terrain=self.terrain, dt=self.dt, latency_s=self.latency_s,
                     noise=self.noise, actuator=self.actuator, joint_damping=self.joint_damping,
-                    joint_friction=self.joint_friction)
+                    joint_friction=self.joint_friction, estimator=self.estimator)
         args.update(kw)
         return Twin(**args)
 
@@ -313,4 +369,4 @@ def _rotation(quat: np.ndarray) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
-__all__ = ["JointCommand", "RobotState", "SensorNoise", "Twin", "quat_to_rpy", "replace"]
+__all__ = ["DEFAULT_ESTIMATOR", "JointCommand", "RobotState", "SensorNoise", "Twin", "quat_to_rpy", "replace"]

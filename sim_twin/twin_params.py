@@ -23,8 +23,8 @@ _ARRAYS = ("joint_damping", "joint_friction", "kp_scale", "kd_scale", "torque_li
 def load_twin_params(path: Path) -> dict:
     """Keyword arguments for :class:`sim_twin.twin.Twin` from a parameter file."""
     try:
-        raw = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a readable twin parameter file ({exc})") from None
     if not isinstance(raw, dict) or raw.get("version") != VERSION:
         raise ValueError(f"{path}: expected a twin parameter file with version {VERSION}")

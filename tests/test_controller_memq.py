@@ -15,14 +15,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from eat_deploy.commands.demo import build_in_process
 from eat_deploy.control import safety
 from eat_deploy.control.bench import TwinThread
-from eat_deploy.control.controller import Controller, ControllerConfig, ExitCode, LockstepClock, Mode
+from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock, Mode
+from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.runners import run_realtime
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
+from eat_deploy.exit_codes import ExitCode
 from eat_deploy.policy.stand import StandPolicy
 from eat_deploy.realtime import set_realtime_priority
 from lcm_types import eat_telemetry_t, gamepad_lcmt, leg_control_data_lcmt, state_estimator_lcmt
@@ -109,21 +110,22 @@ def test_stand_up_interpolates_smoothly_to_the_default_pose():
     hi = np.maximum(q[0], robot.DEFAULT_POSE) + 1e-6
     assert np.all((q >= lo) & (q <= hi))
     assert len(stand) * ctrl.config.period >= ctrl.config.stand_min_s - 1e-9
-    # the stand-up uses the stiffer stand gains, then every policy command the policy gains;
-    # the last command is damping
+    # the stand-up uses the stiffer stand gains, then every policy command the policy gains, then the
+    # soft stop the stand gains again; the last command is damping
     active = [c for c in wire.commands if c["kp_joint"][0] > 0]
     kps = [float(c["kp_joint"][0]) for c in active]
     switch = kps.index(robot.POLICY_KP)
-    assert switch > 0 and all(k == safety.STAND_KP for k in kps[:switch])
-    assert all(
+    stop = switch + kps[switch:].index(safety.STAND_KP)
+    assert switch > 0 and all(k == safety.STAND_KP for k in kps[:switch] + kps[stop:])
+    assert stop - switch == 25 and all(
         np.allclose(c["kp_joint"], robot.POLICY_KP) and np.allclose(c["kd_joint"], robot.POLICY_KD)
-        for c in active[switch:]
+        for c in active[switch:stop]
     )
     last = wire.commands[-1]
     assert np.all(last["kp_joint"] == 0) and np.allclose(last["kd_joint"], safety.DAMPING_KD)
-    # the twin stood
+    # the twin stood, and the soft stop lowered its trunk before the damping
     assert not server.twin.fallen()
-    assert server.twin.base_position[2] > 0.15
+    assert server.twin.base_position[2] < 0.15
     s = ctrl.summary()
     assert s["seconds"] == pytest.approx(0.5) and s["policy_steps"] == 25 and s["safety_events"] == []
     assert s["foreign_commands"] == 0  # our own commands, looped back by memq, are recognised
@@ -300,7 +302,7 @@ def test_gamepad_go_and_stop():
     pad = gamepad_lcmt()
     pad.b = 1
     ctrl.lc.publish(GAMEPAD, pad.encode())
-    run_until(loop, lambda: ctrl.done, max_steps=30)
+    run_until(loop, lambda: ctrl.done, max_steps=120)  # the soft stop (about 1.5 s), then 0.2 s of damping
     assert ctrl.exit_code == ExitCode.OK and "operator" in ctrl.stop_reason
     assert ctrl.events[0].code == SafetyEvent.OPERATOR_STOP
     assert wire.damping()

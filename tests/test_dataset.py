@@ -8,10 +8,10 @@ import h5py
 import numpy as np
 import pytest
 
-from eat_deploy.commands.collect import collect
-from eat_deploy.commands.experts import shape_name, write_manifest
+from eat_deploy.data.collect import collect
 from eat_deploy.data.dataset import DatasetError, open_dataset
 from eat_deploy.errors import UserError
+from eat_deploy.learning.experts.registry import shape_name, write_manifest
 from eat_deploy.policy.expert import export_actor
 from sim_twin.embodiment import Embodiment
 from sim_twin.policy_io import OBS_DIM
@@ -69,6 +69,38 @@ def test_round_trip_and_resume(experts, tmp_path):
     # resuming with other shapes is refused with a clear error
     with pytest.raises(DatasetError, match="cannot resume"):
         collect(experts, str(SHAPES[0]), 3, out, nthread=1)
+
+
+def test_collect_json_is_the_summary_alone_on_stdout(experts, tmp_path):
+    """`collect --json`: one JSON object on stdout (the progress bar is on stderr); without it, one line."""
+    from typer.testing import CliRunner
+
+    from eat_deploy.cli import app
+
+    out = tmp_path / "c.h5"
+    args = ["collect", "--experts", str(experts), "--shapes", SPEC, "--trajectories", "1", "--out", str(out),
+            "--seconds", "0.1", "--envs-per-shape", "1", "--threads", "1"]
+    r = CliRunner().invoke(app, [*args, "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["out"] == str(out) and res["trajectories"] == [1, 1] and res["shapes"] == 2
+    with open_dataset(out) as ds:
+        assert ds.num_trajectories == 2 and ds.num_steps == res["stored_steps"]
+    r = CliRunner().invoke(app, [*args, "--trajectories", "2"])
+    assert r.exit_code == 0, r.output
+    assert r.stdout.startswith(f"{out}: 2 shapes x 2 trajectories") and len(r.stdout.splitlines()) == 1
+
+
+def test_collect_refuses_an_unwritable_out_before_rolling_out(experts, tmp_path):
+    from typer.testing import CliRunner
+
+    from eat_deploy.cli import app
+
+    (tmp_path / "d.h5").mkdir()
+    r = CliRunner().invoke(app, ["collect", "--experts", str(experts), "--shapes", SPEC, "--out",
+                                 str(tmp_path / "d.h5")])
+    assert getattr(r.exception, "exit_code", None) == 2
+    assert str(r.exception) == f"cannot write the dataset to {tmp_path / 'd.h5'}: it is a folder"
 
 
 def test_missing_expert_is_a_user_error(experts, tmp_path):

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from eat_deploy.commands.run import resolve_embodiment
 from eat_deploy.control import safety
+from eat_deploy.control.setup import resolve_embodiment
 from sim_twin.embodiment import (
     PAPER_STOCK,
     PHYSICAL,

@@ -103,14 +103,15 @@ def test_heading_term():
 
 
 def test_feet_slip_term():
-    """Squared horizontal speed of the feet in contact (off by default, scale 0)."""
+    """Squared horizontal speed of the feet in contact (off in task v1, scale 0): a sliding foot counts, a
+    foot in the air does not."""
     env = _one_env()
     env.step(np.zeros((1, 12)))
+    env.qvel[0, :] = 0.0
+    env.qvel[0, 0] = 0.5  # the base slides forward at 0.5 m/s with the legs locked
     st = env.base_state()
-    st["feet"][0, 0, 0] += 0.01  # 1 cm in one 20 ms policy step: 0.5 m/s
-    st["feet"][0, 1, 1] += 0.01  # moves too, but is in the air
     env.contacts = np.array([[True, False, True, True]])
-    assert env.reward_terms(st)["feet_slip"] == pytest.approx(0.25)
+    assert env.reward_terms(st)["feet_slip"] == pytest.approx(3 * 0.25)
     assert "feet_slip" not in env.scales
 
 

@@ -67,6 +67,25 @@ def test_report_writes_results_page(runs, tmp_path):
     assert res2["results"]["clean"]["eat"] == res["results"]["clean"]["eat"]
 
 
+def test_report_json_is_one_object_on_stdout(runs, tmp_path):
+    """`report --json`: where the page and figures went, the methods and the wall-clock, alone on stdout."""
+    from typer.testing import CliRunner
+
+    from eat_deploy.cli import app
+
+    out = tmp_path / "docs" / "results.md"
+    args = ["report", "--runs", str(runs), "--out", str(out), "--grid", "0.3,0.2,0.2", "--trials", "1",
+            "--agents", "1", "--seconds", "0.4", "--threads", "1"]
+    r = CliRunner().invoke(app, [*args, "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["out"] == str(out) and res["figures"] == str(out.parent / "figures")
+    assert {"eat", "eabc"} <= set(res["methods"]) and res["wall_s"] >= 0
+    assert out.is_file() and (out.parent / "figures" / "results_clean.png").is_file()
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0 and r.stdout.startswith(f"wrote {out} (") and len(r.stdout.splitlines()) == 1
+
+
 def test_eval_embodiment_input_override_and_bad_value(runs):
     from eat_deploy.errors import UserError
     from eat_deploy.learning.evaluate import evaluate

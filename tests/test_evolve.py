@@ -288,7 +288,7 @@ def test_operator_session_with_typo_undo_kill_and_resume(tmp_path):
 @pytest.mark.timeout(300)
 def test_twin_auto_killed_after_two_trials_then_resumed(tmp_path, zero_policy):
     d = tmp_path / "tw"
-    args = ["--twin", "--auto", "--controller", str(zero_policy), "--session", str(d), "--iterations", "4",
+    args = ["--twin", "--auto", "--policy", str(zero_policy), "--session", str(d), "--iterations", "4",
             "--seed", "0", "--max-seconds", "0.3"]
     proc = subprocess.Popen(CLI + args, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
@@ -320,13 +320,13 @@ def test_twin_auto_killed_after_two_trials_then_resumed(tmp_path, zero_policy):
 def test_compare_writes_only_its_section(tmp_path, zero_policy):
     md = tmp_path / "results.md"
     md.write_text("# Results\n\n## Someone else's section\n\nkeep me\n")
-    args = [*CLI, "compare", "--controller", str(zero_policy), "--out", str(tmp_path / "cmp"), "--iterations", "2",
+    args = [*CLI, "compare", "--policy", str(zero_policy), "--out", str(tmp_path / "cmp"), "--iterations", "2",
             "--max-seconds", "0.2", "--results-md", str(md), "--json"]
     for _ in range(2):  # the second run resumes the finished sessions and rewrites the section in place
         out = subprocess.run(args, capture_output=True, text=True, timeout=180, env=_env(), cwd=ROOT)
         assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
-    assert summary["controllers"]["zero"][0]["curve"] == [0.0, 0.0]
+    assert summary["policies"]["zero"][0]["curve"] == [0.0, 0.0]
     text = md.read_text()
     assert text.startswith("# Results\n\n## Someone else's section\n\nkeep me\n")
     assert text.count("## Evolution") == 1 and "cmp/compare.png" in text
@@ -376,7 +376,7 @@ def test_wizard_hardware_launch_path_without_a_tty(tmp_path):
 
 
 def test_trial_command_json(zero_policy):
-    out = subprocess.run(CLI + ["trial", "--controller", str(zero_policy), "--step-height", "0.05,0.1",
+    out = subprocess.run(CLI + ["trial", "--policy", str(zero_policy), "--step-height", "0.05,0.1",
                                 "--max-seconds", "0.2", "--json"], capture_output=True, text=True, timeout=120,
                          env=_env(), cwd=ROOT)
     assert out.returncode == 0, out.stderr
@@ -426,8 +426,9 @@ def test_one_writer_per_session(tmp_path):
 @pytest.mark.netns
 @pytest.mark.timeout(240)
 def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_url):
-    """The real TTY path of --launch-run: the wizard starts `eat-deploy run` (here against the twin over udpm,
-    inside the private namespace), the operator gives go with Enter, then types the result."""
+    """The real TTY path of --launch-run: the wizard starts `eat-deploy run` (here against the twin and a real
+    `eat-deploy guard`, as on the robot, over udpm inside the private namespace), the operator gives go with
+    Enter, then types the result."""
     import pexpect
 
     from eat_deploy.policy.base import bundled_names
@@ -440,10 +441,13 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
     twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--embodiment", "0.32,0.23,0.24",
                              "--seconds", "120", "--quiet", "--rt-priority", "10"], env=env, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    guard = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "guard", "--no-gamepad", "--seconds", "120",
+                              "--rt-priority", "10"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
     try:
         wait_for_twin_state(netns_url, twin)
         child = pexpect.spawn(CLI[0], CLI[1:] + ["--session", str(d), "--iterations", "1", "--seed", "0",
-                                                "--controller", "ppo-single", "--launch-run", "--run-seconds", "2"],
+                                                "--policy", "ppo-single", "--launch-run", "--run-seconds", "2"],
                               encoding="utf-8", dimensions=(40, 120), env=env, cwd=str(ROOT), timeout=90)
         child.expect(BUILD)  # seed 0 suggests (0.32, 0.23, 0.24) first, the twin's shape
         child.sendline("y")
@@ -462,6 +466,8 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
         child.expect("finished")
         child.expect(pexpect.EOF)
     finally:
+        guard.terminate()
+        guard.wait(30)
         twin.terminate()
         twin.wait(30)
     t = Session(d, readonly=True).status()["trials"][0]

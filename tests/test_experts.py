@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from eat_deploy.commands import experts as ex
+from eat_deploy.errors import UserError
+from eat_deploy.learning.experts import gate, grid, registry, settings
 from eat_deploy.policy.base import PolicyError, load_policy
 from eat_deploy.policy.expert import ExpertPolicy, export_actor
 from sim_twin.embodiment import PAPER_STOCK, Embodiment
@@ -28,14 +29,15 @@ def test_short_ppo_run_increases_return(tmp_path):
     import torch
     from rsl_rl.algorithms import PPO
 
+    from eat_deploy.learning.experts.vec_env import make_vec_env
     from sim_twin.env import EnvConfig, LeggedEnv
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
     scales = {"tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5}
     env = LeggedEnv(PAPER_STOCK, 64, cfg=EnvConfig(nthread=2, tracking_sigma=0.25, reward_scales=scales), seed=0)
-    venv = ex.make_vec_env(env)
-    alg = PPO.construct_algorithm(venv.get_observations(), venv, ex.rsl_cfg(), "cpu")
+    venv = make_vec_env(env)
+    alg = PPO.construct_algorithm(venv.get_observations(), venv, settings.rsl_cfg(), "cpu")
     obs = venv.get_observations()
     means = []
     for _ in range(30):
@@ -91,7 +93,7 @@ def test_export_load_round_trip_and_errors(tmp_path):
 
 def test_gate_flags_a_standing_policy():
     """A zero-action policy stands: no falls, four feet down, but it does not walk, so it fails."""
-    res = ex.evaluate([lambda o: np.zeros((len(o), 12), np.float32)], [PAPER_STOCK], episodes=4, seconds=4.0)[0]
+    res = gate.evaluate([lambda o: np.zeros((len(o), 12), np.float32)], [PAPER_STOCK], episodes=4, seconds=4.0)[0]
     assert res["fall_rate"] == 0.0
     assert min(res["duty"]) > 0.9
     assert abs(res["distance_m"]) < 0.5 and not res["pass"]
@@ -105,19 +107,28 @@ def test_parent_choice_prefers_near_and_good():
     done = [r([0.3, 0.2, 0.2], True, 0.9), r([0.3, 0.25, 0.2], True, 0.5), r([0.3, 0.25, 0.25], False, 1.0),
             r([0.4, 0.2, 0.2], True, 0.99)]
     # (0.3, 0.25, 0.25): the failing exact-neighbour is skipped, two passing at distance 1 -> better score
-    assert ex.choose_parent([0.3, 0.25, 0.3], done)["shape"] == [0.3, 0.25, 0.2]
-    assert ex.choose_parent([0.3, 0.2, 0.25], done)["shape"] == [0.3, 0.2, 0.2]
-    assert ex.choose_parent([0.4, 0.2, 0.25], done)["shape"] == [0.4, 0.2, 0.2]
-    assert ex.choose_parent([0.3, 0.2, 0.2], []) is None
+    assert grid.choose_parent([0.3, 0.25, 0.3], done)["shape"] == [0.3, 0.25, 0.2]
+    assert grid.choose_parent([0.3, 0.2, 0.25], done)["shape"] == [0.3, 0.2, 0.2]
+    assert grid.choose_parent([0.4, 0.2, 0.25], done)["shape"] == [0.4, 0.2, 0.2]
+    assert grid.choose_parent([0.3, 0.2, 0.2], []) is None
+
+
+def test_a_damaged_manifest_is_one_line(tmp_path):
+    (tmp_path / "manifest.json").write_bytes(b"\xff\xfe{")
+    with pytest.raises(UserError, match="manifest.json is not UTF-8 text .*expected the expert registry manifest"):
+        registry.load_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{")
+    with pytest.raises(UserError, match="manifest.json is not valid JSON"):
+        registry.load_manifest(tmp_path)
 
 
 def test_committed_experts_load():
     """Every expert in the committed registry loads with safetensors and has a gate record."""
-    man = ex.load_manifest(ex.EXPERTS_DIR)
+    man = registry.load_manifest(registry.EXPERTS_DIR)
     if not man["experts"]:
         pytest.skip("no experts committed yet")
     for r in man["experts"]:
-        pol = load_policy(ex.EXPERTS_DIR / r["checkpoint"])
+        pol = load_policy(registry.EXPERTS_DIR / r["checkpoint"])
         assert pol.config["embodiment"] == r["shape"]
         assert pol.act(np.zeros((1, OBS_DIM), np.float32)).shape == (1, 12)
         assert {"distance_m", "fall_rate", "duty", "heading_drift_deg", "pass"} <= set(r["gate"])
@@ -132,7 +143,7 @@ def test_train_grid_on_local_ray(tmp_path):
         pytest.skip(f"ray cannot start here: {exc}")
     try:
         shapes = [PAPER_STOCK, Embodiment(0.3, 0.25, 0.2)]
-        man = ex.train_grid(shapes, tmp_path / "experts", tmp_path / "runs", workers=1, ray_address="auto",
+        man = grid.train_grid(shapes, tmp_path / "experts", tmp_path / "runs", workers=1, ray_address="auto",
                             job_overrides={"root_max_steps": 6144, "child_max_steps": 6144,
                                            "ppo": {"num_envs": 64, "num_steps_per_env": 24},
                                            "gate_episodes": 2, "gate_seconds": 2.0},
@@ -140,12 +151,33 @@ def test_train_grid_on_local_ray(tmp_path):
     finally:
         ray.shutdown()
     names = {r["name"] for r in man["experts"]}
-    assert names == {ex.shape_name(s.to_list()) for s in shapes}
+    assert names == {registry.shape_name(s.to_list()) for s in shapes}
     child = [r for r in man["experts"] if r["shape"] == [0.3, 0.25, 0.2]][0]
     assert child["parent"] and "t0300_f0200_h0200" in child["parent"]
     for r in man["experts"]:
         load_policy(tmp_path / "experts" / r["checkpoint"])
     assert json.loads((tmp_path / "experts" / "manifest.json").read_text())["experts"]
+
+
+def test_train_grid_on_a_local_process_pool(tmp_path):
+    """The default path: the root, then a child warm-started from it, in a spawned worker; the manifest,
+    status.json and the stock copy (--single-out) are written."""
+    shapes = [PAPER_STOCK, Embodiment(0.3, 0.25, 0.2)]
+    seen = []
+    man = grid.train_grid(shapes, tmp_path / "experts", tmp_path / "runs", workers=1,
+                          job_overrides={"root_max_steps": 768, "child_max_steps": 768, "ppo": {"num_envs": 32},
+                                         "gate_episodes": 1, "gate_seconds": 0.5},
+                          single_dir=tmp_path / "single", progress=seen.append)
+    assert [r["name"] for r in man["experts"]] == ["t0300_f0200_h0200", "t0300_f0250_h0200"]
+    child = man["experts"][1]
+    assert child["parent"].endswith("t0300_f0200_h0200_seed0") and child["steps"] == 768
+    assert json.loads((tmp_path / "experts" / "manifest.json").read_text()) == json.loads(json.dumps(man))
+    assert json.loads((tmp_path / "runs" / "status.json").read_text())["finished"] == 2
+    assert seen[0]["note"] == "root race" and seen[-1]["note"] == "done"
+    root_cfg = json.loads((tmp_path / "single" / "config.json").read_text())
+    assert root_cfg["embodiment"] == [0.3, 0.2, 0.2] and root_cfg["training"]["ppo"]["num_envs"] == 32
+    for r in man["experts"]:
+        load_policy(tmp_path / "experts" / r["checkpoint"])
 
 
 def test_train_writes_below_the_working_directory_and_checks_it_first(tmp_path, monkeypatch):
@@ -165,3 +197,82 @@ def test_train_writes_below_the_working_directory_and_checks_it_first(tmp_path, 
                                  "--runs", str(tmp_path / "runs" / "x")])
     assert getattr(r.exception, "exit_code", None) == 2 and "checkpoints folder" in str(r.exception), r.output
     assert not (tmp_path / "reg").exists()
+
+
+def test_runner_trains_as_the_loop_written_out_by_hand(tmp_path, capfd):
+    """train_one drives rsl-rl's OnPolicyRunner; three iterations give the weights of PPO's loop written out
+    by hand from the same seeds, and nothing the job prints reaches stdout (it goes to train.log)."""
+    import torch
+    from rsl_rl.algorithms import PPO
+
+    from eat_deploy.learning.experts.runner import train_one
+    from eat_deploy.learning.experts.vec_env import make_vec_env
+    from sim_twin.env import EnvConfig, LeggedEnv, Randomization
+
+    n, iters = 32, 3
+    job = {"shape": PAPER_STOCK.to_list(), "run_dir": str(tmp_path / "runs"), "out_dir": str(tmp_path / "reg"),
+           "ppo": {"num_envs": n}, "max_steps": n * 24 * iters, "no_export": True, "gate_episodes": 1,
+           "gate_seconds": 0.2}
+    res = train_one(job)
+    assert res["steps"] == n * 24 * iters and not res["pass"]
+    run = tmp_path / "runs" / "t0300_f0200_h0200"
+    assert capfd.readouterr().out == ""
+    assert "Actor Model" in (run / "train.log").read_text()
+    assert not (tmp_path / "reg").exists()  # no_export
+    state = torch.load(run / "ckpt.pt", weights_only=True)
+    assert state["steps"] == res["steps"] and state["iter"] == iters
+
+    cfg = EnvConfig(nthread=1, reward_scales=settings.reward_scales())
+    env = LeggedEnv(PAPER_STOCK, n, cfg=cfg, rand=Randomization(), seed=0)
+    env.episode_length[:] = np.random.default_rng(0).integers(0, env.max_episode_length, n)
+    venv = make_vec_env(env)
+    torch.manual_seed(0)
+    alg = PPO.construct_algorithm(venv.get_observations(), venv, settings.rsl_cfg(settings.ppo_settings(job["ppo"])),
+                                  "cpu")
+    obs = venv.get_observations()
+    alg.train_mode()
+    for _ in range(iters):
+        with torch.inference_mode():
+            for _ in range(24):
+                obs, rew, dones, extras = venv.step(alg.act(obs))
+                alg.process_env_step(obs, rew, dones, extras)
+            alg.compute_returns(obs)
+        alg.update()
+    for k, v in alg.actor.state_dict().items():
+        assert torch.equal(v, state["actor_state_dict"][k]), k
+
+
+def test_train_json_says_where_the_registry_is(tmp_path):
+    """`experts train --json` prints one JSON object on stdout (progress goes to stderr): here a resumed
+    registry whose one shape is finished, so nothing trains."""
+    from typer.testing import CliRunner
+
+    from eat_deploy.cli import app
+
+    reg, runs = tmp_path / "reg", tmp_path / "runs"
+    name = registry.shape_name([0.3, 0.25, 0.25])
+    export_actor(reg / name, _random_layers(np.random.default_rng(1)), embodiment=Embodiment(0.3, 0.25, 0.25),
+                 extra={})
+    rec = {"name": name, "shape": [0.3, 0.25, 0.25], "steps": 100, "wall_s": 1.0, "parent": None, "pass": True,
+           "gate": {"pass": True, "score": 1.0}, "checkpoint": name + "/"}
+    registry.write_manifest(reg, {"version": 1, "grid": "custom", "experts": [rec], "total_steps": 100})
+    r = CliRunner().invoke(app, ["experts", "train", "--shape", "0.3,0.25,0.25", "--resume", "--out", str(reg),
+                                 "--runs", str(runs), "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["registry"] == str(reg) and res["runs"] == str(runs)
+    assert (res["experts"], res["passed"], res["failed"], res["total_steps"]) == (1, 1, [], 100)
+    assert json.loads((runs / "status.json").read_text())["note"] == "done" and res["status"] == str(
+        runs / "status.json")
+    assert "1/1 finished" in r.stderr
+
+
+def test_bench_env_takes_threads():
+    from typer.testing import CliRunner
+
+    from eat_deploy.cli import app
+
+    r = CliRunner().invoke(app, ["bench", "env", "--num-envs", "2", "--steps", "3", "--threads", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["nthread"] == 1 and res["num_envs"] == 2 and res["steps_per_s"] > 0

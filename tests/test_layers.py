@@ -80,7 +80,6 @@ def test_no_module_imports_a_higher_layer():
     assert bad == []
 
 
-@pytest.mark.xfail(strict=True, reason="commands still import each other")
 def test_no_command_imports_another_command():
     commands = [(m, p) for m, p in project_modules() if m.startswith(COMMANDS + ".")]
     assert len(commands) >= 5

@@ -144,7 +144,8 @@ def test_robot_fingerprint_and_size_match_sheet(name):
 def test_exactly_the_eight_robot_types():
     assert set(ROBOT_TYPES) == set(SHEET_ROBOT)
     assert all(name.startswith("eat_") for name in PROJECT_TYPES)
-    assert set(PROJECT_TYPES) == {"eat_telemetry_t", "eat_twin_control_t", "eat_twin_status_t"}
+    assert set(PROJECT_TYPES) == {"eat_telemetry_t", "eat_twin_control_t", "eat_twin_status_t", "eat_run_cmd_t",
+                                  "eat_guard_status_t"}
 
 
 def test_lcm_sources_have_no_package_statement():
@@ -200,6 +201,11 @@ def test_project_type_layouts():
     assert len(tel.encode()) == 8 + 24 + 8 + 8 + 4 * 72 + 4 + 7 + 4
     assert len(lcm_types.eat_twin_control_t().encode()) == 8 + 8 + 4 + 4 + 12 + 12 + 4 + 4 + 4 + 4
     assert len(lcm_types.eat_twin_status_t().encode()) == 8 + 8 + 8 + 8 + 4 + 4 + 12 + 12 + 16 + 4
+    # the guard's types: run -> guard (sequence, mode, then leg_control_command_lcmt's q_des, kp_joint, kd_joint)
+    run = lcm_types.eat_run_cmd_t()
+    assert len(run.q_des) == len(run.kp_joint) == len(run.kd_joint) == 12
+    assert len(run.encode()) == 8 + 8 + 8 + 4 + 3 * 12 * 4
+    assert len(lcm_types.eat_guard_status_t().encode()) == 8 + 8 + 4 + 4 + 8 + 8 + 8
 
 
 def test_types_by_fingerprint():

@@ -13,8 +13,8 @@ from packaging.version import Version
 
 ROOT = Path(__file__).resolve().parent.parent
 LOCK = ROOT / "requirements.lock"
-#: installed by venv itself or being the project: never pinned in the lock
-NOT_LOCKED = {"eat-deploy", "pip", "setuptools", "wheel"}
+#: the project itself, and the installer venv brings: never pinned in the lock
+NOT_LOCKED = {"eat-deploy", "pip"}
 
 
 def _lock_digest():

@@ -11,14 +11,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eat_deploy.commands import experts
-from eat_deploy.commands.demo import build_in_process
 from eat_deploy.control import safety
-from eat_deploy.control.controller import Controller, ControllerConfig, ExitCode, LockstepClock, Mode
+from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock, Mode
+from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.policy_step import ObsSpec, StepResult, act_batch, step, valid_actions
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
 from eat_deploy.evolve.trial import TrialSpec, run_twin_trial
+from eat_deploy.exit_codes import ExitCode
 from eat_deploy.learning.evaluate import rollout
+from eat_deploy.learning.experts import gate as expert_gate
 from eat_deploy.policy.base import PolicyError, load_policy
 from eat_deploy.policy.stand import StandPolicy
 from eat_deploy.replay.check_policy import check_policy
@@ -172,7 +173,7 @@ def test_a_48d_policy_gets_the_command_block_in_every_caller(tmp_path):
     seen["batched eval"] = eval_pol.stepped()
 
     gate_pol = Recording()
-    experts.evaluate([gate_pol.act], [PAPER_STOCK], episodes=2, seconds=0.1, obs_spec=ObsSpec.of(gate_pol))
+    expert_gate.evaluate([gate_pol.act], [PAPER_STOCK], episodes=2, seconds=0.1, obs_spec=ObsSpec.of(gate_pol))
     seen["expert gate"] = gate_pol.stepped()
 
     for caller, obs in seen.items():
@@ -216,7 +217,7 @@ def test_one_action_becomes_the_same_clamped_targets_in_every_caller(tmp_path, m
     rollout(Constant(), [PAPER_STOCK], 2, noisy=False, seconds=0.1, seed=0, nthread=1)
     sent["batched eval"] = np.array([q[1] for q in env_targets[:n]])
     env_targets.clear()
-    experts.evaluate([Constant().act], [PAPER_STOCK], episodes=2, seconds=0.1)
+    expert_gate.evaluate([Constant().act], [PAPER_STOCK], episodes=2, seconds=0.1)
     sent["expert gate"] = np.array([q[0] for q in env_targets[:n]])
 
     for caller, q in sent.items():
@@ -231,7 +232,7 @@ def test_bad_actions_stop_the_robot_in_every_caller():
     assert out.status == "failed" and "out of range" in out.reason
     res = rollout(Constant(np.full(12, np.nan)), [PAPER_STOCK], 2, noisy=False, seconds=0.2, seed=0, nthread=1)
     assert res["fell"].all() and np.all(res["length"] == 1)
-    gate = experts.evaluate([Constant(np.full(12, 30.0)).act], [PAPER_STOCK], episodes=2, seconds=0.2)[0]
+    gate = expert_gate.evaluate([Constant(np.full(12, 30.0)).act], [PAPER_STOCK], episodes=2, seconds=0.2)[0]
     assert gate["fall_rate"] == 1.0 and not gate["pass"]
 
 

@@ -15,6 +15,7 @@ import pytest
 from sessions import stopped_on_stale_state, wait_for_twin_state
 from typer.testing import CliRunner
 
+from eat_deploy.exit_codes import ExitCode
 from eat_deploy.replay.reader import HEADER_SIZE, scan_log, write_log
 
 runner = CliRunner()
@@ -44,7 +45,7 @@ def policy_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def run_log(tmp_path_factory, policy_dir) -> Path:
     """A controller + twin run in one process over memq (the controller's own --log recorder)."""
-    from eat_deploy.commands.demo import build_in_process
+    from eat_deploy.control.in_process import build_in_process
     from eat_deploy.policy.base import load_policy
     from sim_twin.embodiment import STOCK
 
@@ -96,7 +97,7 @@ def test_check_policy_reports_zero_difference(run_log, policy_dir):
 
 def test_check_policy_with_the_bundled_policy_by_its_logged_name(tmp_path):
     """No --policy: the name in the telemetry (a bundled policy) is loaded and re-run."""
-    from eat_deploy.commands.demo import build_in_process
+    from eat_deploy.control.in_process import build_in_process
     from eat_deploy.policy.base import bundled_names, load_policy
     from sim_twin.embodiment import STOCK
 
@@ -119,7 +120,7 @@ def test_check_policy_with_the_bundled_policy_by_its_logged_name(tmp_path):
 def test_check_policy_catches_another_policy(run_log, tmp_path):
     other = random_policy(tmp_path / "other", seed=7)
     r = cli("replay", str(run_log), "--check-policy", "--policy", str(other), "--json")
-    assert r.exit_code == 4
+    assert r.exit_code == ExitCode.POLICY_DIFFERS
     assert json.loads(r.stdout)["max_abs_diff"] > 1e-3
 
 
@@ -155,7 +156,7 @@ def test_check_policy_without_telemetry_exits_5(tmp_path):
     log = tmp_path / "twin_only.lcmlog"
     simulate_log(log, make_twin(), excitation()[:10], seconds=0.1)
     r = cli("replay", str(log), "--check-policy")
-    assert r.exit_code == 5 and "no policy steps" in r.output
+    assert r.exit_code == ExitCode.NOTHING_TO_COMPARE and "no policy steps" in r.output
 
 
 def test_mcap_export_reads_back_with_equal_counts(run_log, tmp_path):
@@ -233,20 +234,20 @@ def test_cli_republish_to_memq(run_log):
     assert s["republish"]["published"] == 3 * s["channels"]["eat_telemetry"]["count"]
 
 
-def test_truncated_log_replays_its_intact_prefix(run_log, tmp_path):
+def test_truncated_log_replays_its_intact_prefix(run_log, policy_dir, tmp_path):
     data = run_log.read_bytes()
     scan = scan_log(run_log)
     cut = scan.events[1000].offset + HEADER_SIZE + 5  # inside event 1000
     bad = tmp_path / "truncated.lcmlog"
     bad.write_bytes(data[:cut])
     r = cli("replay", str(bad), "--json")
-    assert r.exit_code == 3
+    assert r.exit_code == ExitCode.DAMAGED_LOG
     s = json.loads(r.stdout)
     assert s["damaged"] and s["damage_offset"] == scan.events[1000].offset and s["intact_events"] == 1000
     assert "truncated" in s["damage"][0]["reason"]
     r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "replay", str(bad), "--check-policy", "--policy",
-                        str(scan.path.parent)], capture_output=True, text=True, timeout=120)
-    assert r.returncode in (3, 5) and "Traceback" not in r.stderr
+                        str(policy_dir)], capture_output=True, text=True, timeout=120)
+    assert r.returncode in (ExitCode.DAMAGED_LOG, ExitCode.NOTHING_TO_COMPARE) and "Traceback" not in r.stderr
     assert f"damaged at byte {scan.events[1000].offset}" in r.stderr and "1000 intact events" in r.stderr
 
 
@@ -297,14 +298,14 @@ def test_fuzz_damaged_logs(run_log, tmp_path):
         if i % 40 == 1:
             r = cli("replay", str(path), "--json", "--export-mcap", str(tmp_path / "f.mcap"), "--plot",
                     str(tmp_path / "fp"))
-            assert r.exit_code in (0, 3), r.output
+            assert r.exit_code in (ExitCode.OK, ExitCode.DAMAGED_LOG), r.output
 
 
 def test_not_a_log_and_missing_file(tmp_path):
     junk = tmp_path / "junk.lcmlog"
     junk.write_bytes(os.urandom(5000))
     r = cli("replay", str(junk), "--json")
-    assert r.exit_code == 3 and json.loads(r.stdout)["events"] == 0
+    assert r.exit_code == ExitCode.DAMAGED_LOG and json.loads(r.stdout)["events"] == 0
     r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "replay", str(tmp_path / "missing.lcmlog")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no such log" in r.stderr and "Traceback" not in r.stderr
@@ -355,11 +356,11 @@ def _logged_session(netns_url: str, root: Path, policy_dir: Path) -> tuple:
     # whole group makes the binary flush and close its log (a plain terminate() leaves it running)
     logger = subprocess.Popen(["lcm-logger", "-q", "-f", "-l", netns_url, str(logger_log)], start_new_session=True)
     twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--rt-priority",
-                             "10", "--seconds", "30", "--record", str(twin_log), "--lcm-url", netns_url],
+                             "10", "--seconds", "30", "--log", str(twin_log), "--lcm-url", netns_url],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         wait_for_twin_state(netns_url, twin)
-        run = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "run", "--policy", str(policy_dir),
+        run = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "run", "--no-guard", "--policy", str(policy_dir),
                               "--embodiment", "0.30,0.195,0.195", "--yes", "--seconds", "2", "--quiet", "--json",
                               "--rt-priority", "20", "--log", str(run_log_path), "--lcm-url", netns_url],
                              capture_output=True, text=True, timeout=120)
@@ -395,6 +396,6 @@ def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir)
     assert s["max_abs_diff"] <= 1e-4
     assert np.isfinite(s["twin"]["rms_rad"])
     print("lcm-logger log: twin error rms", s["twin"]["rms_rad"], "max", s["twin"]["max_rad"])
-    # the twin's own --record log
+    # the twin's own --log log
     r = cli("replay", str(twin_log), "--json")
     assert r.exit_code == 0 and json.loads(r.stdout)["channels"]["spi_debug_cmd"]["count"] > 0

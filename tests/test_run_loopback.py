@@ -127,6 +127,7 @@ def test_killing_the_twin_mid_walk_gets_damping_within_60_ms(tmp_path):
     wait_for_twin_state(URL, twin)
     run = _cli(
         "run",
+        "--no-guard",
         "--policy",
         policy,
         "--embodiment",
@@ -214,8 +215,8 @@ def _walk(policy: str, e: str) -> subprocess.CompletedProcess:
     try:
         wait_for_twin_state(URL, twin)
         return subprocess.run(
-            [*CLI, "run", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes", "--seconds", "10",
-             "--json"],
+            [*CLI, "run", "--no-guard", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes",
+             "--seconds", "10", "--json"],
             capture_output=True,
             text=True,
             env=_env(),
@@ -257,7 +258,7 @@ def _random_expert(path: Path) -> Path:
 
 
 def test_lockstep_over_lcm_matches_in_process(tmp_path):
-    from eat_deploy.commands.demo import build_in_process
+    from eat_deploy.control.in_process import build_in_process
     from eat_deploy.policy.base import load_policy, resolve
     from sim_twin.embodiment import Embodiment
 
@@ -267,6 +268,7 @@ def test_lockstep_over_lcm_matches_in_process(tmp_path):
     seconds = "2"
     run = _cli(
         "run",
+        "--no-guard",
         "--policy",
         str(policy_dir),
         "--embodiment",

@@ -1,8 +1,8 @@
 """``eat-deploy calibrate``: morphology records, joint zero offsets, twin identification.
 
-Exit codes (docs/calibration.md): 0 ok, 1 internal error, 2 usage error or unusable input
-(bad log, robot not still, offsets out of range, unknown part), 3 damaged log (the intact part
-was used), 130 Ctrl-C.
+Exit codes: :class:`eat_deploy.exit_codes.ExitCode` (docs/robot.md): USAGE (2) for unusable
+input (bad log, robot not still, offsets out of range, unknown part), DAMAGED_LOG (8) when
+``joints`` used the intact part of a damaged log.
 """
 
 from __future__ import annotations
@@ -15,8 +15,10 @@ from typing import Annotated
 import typer
 
 from calibration import WORK_DIR
+from eat_deploy.cli_common import DEFAULT_SEED, EmbodimentText, Json, LcmUrl, Morphology, Seed
 from eat_deploy.errors import UserError
-from eat_deploy.paths import check_writable
+from eat_deploy.exit_codes import ExitCode
+from eat_deploy.paths import check_text, check_writable
 
 calibrate_app = typer.Typer(help="Calibration: morphology records, joint offsets, twin identification.",
                             no_args_is_help=True)
@@ -44,12 +46,12 @@ def morphology(
     = None,
     front_tube: Annotated[str | None, typer.Option(help="Front tibia tube id (parts catalogue).")] = None,
     hind_tube: Annotated[str | None, typer.Option(help="Hind tibia tube id (parts catalogue).")] = None,
-    hip_to_hip: Annotated[float | None, typer.Option(help="Measured front-to-hind abad pivot distance [m].")] = None,
+    hip_to_hip: Annotated[float | None, typer.Option(help="Measured front-to-hind abad pivot distance (m).")] = None,
     torso: Annotated[float | None, typer.Option(help="Torso value (paper scale) if hip-to-hip was not measured.")]
     = None,
     front_tibia: Annotated[float | None, typer.Option(help="Measured front tube length, knee axis to foot centre "
-                                                      "[m].")] = None,
-    hind_tibia: Annotated[float | None, typer.Option(help="Measured hind tube length [m].")] = None,
+                                                      "(m).")] = None,
+    hind_tibia: Annotated[float | None, typer.Option(help="Measured hind tube length (m).")] = None,
     operator: Annotated[str | None, typer.Option(help="Who measured.")] = None,
     notes: Annotated[str, typer.Option(help="Free text kept in the record.")] = "",
     catalogue: Annotated[Path | None, typer.Option(help="Parts catalogue (default calibration/data/"
@@ -57,12 +59,13 @@ def morphology(
     out: Annotated[Path | None, typer.Option(help=f"Record file (default {WORK_DIR}/morphology/"
                                              "morphology-DATE.json in the working directory).")] = None,
     no_input: Annotated[bool, typer.Option(help="Never prompt: missing values are an error.")] = False,
-    json_out: Annotated[bool, typer.Option("--json", help="Print the record as JSON.")] = False,
+    json_out: Json = False,
 ) -> None:
     """Record what is installed (parts, measured lengths) and the embodiment it gives."""
     from calibration.morphology import build_record, default_path, load_catalogue_or_none, write_record
 
     out = check_writable(out or default_path(), "morphology record")
+    check_text(catalogue, "parts catalogue")
     console = _console()
     try:
         cat = load_catalogue_or_none(catalogue)
@@ -81,7 +84,7 @@ def morphology(
             spacer_ids = [] if spacers.strip().lower() in ("", "none", "-") else \
                 [s.strip() for s in spacers.split(",") if s.strip()]
         if hip_to_hip is None and torso is None and ask:
-            hip_to_hip = _floats_or_none(typer.prompt("measured hip-to-hip distance [m] (Enter: from the spacer "
+            hip_to_hip = _floats_or_none(typer.prompt("measured hip-to-hip distance (m) (Enter: from the spacer "
                                                       "stack)", default="", show_default=False))
         tubes = ", ".join(t.id for t in cat.tubes)
         if front_tube is None and ask:
@@ -95,7 +98,7 @@ def morphology(
                     listed = cat.tube(tube_id).measured_m
                 except ValueError as exc:
                     raise UserError(str(exc)) from None
-                value = _floats_or_none(typer.prompt(f"measured {side} tube length [m] (Enter: {listed:g} from the "
+                value = _floats_or_none(typer.prompt(f"measured {side} tube length (m) (Enter: {listed:g} from the "
                                                      "catalogue)", default="", show_default=False))
                 if side == "front":
                     front_tibia = value
@@ -103,11 +106,11 @@ def morphology(
                     hind_tibia = value
     else:
         if hip_to_hip is None and torso is None and ask:
-            hip_to_hip = float(typer.prompt("measured hip-to-hip distance [m]", default="0.38"))
+            hip_to_hip = float(typer.prompt("measured hip-to-hip distance (m)", default="0.38"))
         if front_tibia is None and ask:
-            front_tibia = float(typer.prompt("measured front tibia, knee axis to foot centre [m]", default="0.195"))
+            front_tibia = float(typer.prompt("measured front tibia, knee axis to foot centre (m)", default="0.195"))
         if hind_tibia is None and ask:
-            hind_tibia = float(typer.prompt("measured hind tibia [m]", default=str(front_tibia)))
+            hind_tibia = float(typer.prompt("measured hind tibia (m)", default=str(front_tibia)))
     if operator is None:
         operator = typer.prompt("operator", default=os.environ.get("USER", "")) if ask else \
             os.environ.get("USER", "")
@@ -138,7 +141,7 @@ def joints(
     out: Annotated[Path | None, typer.Option(help=f"Offsets file (default {WORK_DIR}/joint_offsets.json in the "
                                              "working directory, where `eat-deploy run` looks first).")] = None,
     operator: Annotated[str, typer.Option(help="Who calibrated.")] = "",
-    json_out: Annotated[bool, typer.Option("--json", help="Print the offsets file as JSON.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the offsets file as one JSON object.")] = False,
 ) -> None:
     """Joint zero offsets from a log of the robot in its calibration pose."""
     from calibration.joints import WORK_PATH, OffsetError, describe, measure_offsets, write_offsets
@@ -164,24 +167,7 @@ def joints(
         console.print(f"{res['samples']} samples in {res['window_s'][0]:.2f}-{res['window_s'][1]:.2f} s, max std "
                       f"{max(res['std_rad']):.2g} rad -> {path}")
     if scan.damaged:
-        raise typer.Exit(3)
-
-
-def _embodiment(embodiment: str | None, morphology: Path | None):
-    from sim_twin.embodiment import STOCK, Embodiment, EmbodimentError
-
-    if embodiment and morphology:
-        raise UserError("give either --embodiment or --morphology, not both")
-    if morphology is not None:
-        from eat_deploy.control.morphology import load_morphology
-
-        return load_morphology(morphology)[0]
-    if embodiment:
-        try:
-            return Embodiment.parse(embodiment)
-        except EmbodimentError as exc:
-            raise UserError(str(exc)) from None
-    return STOCK
+        raise typer.Exit(ExitCode.DAMAGED_LOG)
 
 
 @calibrate_app.command("twin")
@@ -195,15 +181,19 @@ def twin(
     fit: Annotated[str, typer.Option(help="Parameters to fit, comma separated.")]
     = "latency,gain,damping,friction,torque_limit",
     params: Annotated[Path | None, typer.Option(help="Start values (a twin parameter file).")] = None,
-    embodiment: Annotated[str | None, typer.Option(help="T,F,H of the robot (default stock).")] = None,
-    morphology: Annotated[Path | None, typer.Option(help="Morphology record of the robot.")] = None,
-    segment: Annotated[float, typer.Option(help="Segment length [s]; each starts from the logged state.")] = 0.25,
-    max_seconds: Annotated[float, typer.Option(help="Use at most this much of each log [s] (0: all).")] = 4.0,
+    embodiment: EmbodimentText = None,
+    morphology: Morphology = None,
+    segment: Annotated[float, typer.Option(help="Segment length (s); each starts from the logged state.")] = 0.25,
+    max_seconds: Annotated[float, typer.Option(help="Use at most this much of each log (s) (0: all).")] = 4.0,
     max_nfev: Annotated[int, typer.Option(help="Least-squares iterations per stage.")] = 8,
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    json_out: Json = False,
 ) -> None:
-    """Fit latency, damping, friction, gain scale per joint and torque limit to logged joint trajectories."""
+    """Fit latency, damping, friction, gain scale per joint and torque limit to logged joint trajectories.
+
+    Without --embodiment or --morphology the robot is the stock Mini Cheetah (0.30,0.195,0.195).
+    """
     from calibration.twin_id import WORK_PATH, TwinParams, identify, write_params
+    from eat_deploy.control.setup import resolve_embodiment
     from eat_deploy.replay.reader import NotALogError, scan_log
     from sim_twin.log_replay import NoTrajectory
 
@@ -214,8 +204,9 @@ def twin(
         if not p.exists():
             raise UserError(f"no such log: {p}")
     out = check_writable(out or WORK_PATH, "twin parameter file")
+    check_text(params, "twin parameter file")
     names = tuple(s.strip() for s in fit.split(",") if s.strip())
-    e = _embodiment(embodiment, morphology)
+    e = resolve_embodiment(embodiment, morphology)
     start = TwinParams.from_file(params) if params is not None else None
     try:
         events = {str(p): scan_log(p).events for p in logs}
@@ -250,65 +241,47 @@ def excite(
                                            "robot.")] = False,
     twin_params: Annotated[Path | None, typer.Option(help="--simulate: twin parameter file.")] = None,
     base: Annotated[str, typer.Option(help="--simulate: fixed (on a stand) or free.")] = "fixed",
-    lcm_url: Annotated[str | None, typer.Option(help="Robot/twin LCM URL (default $LCM_DEFAULT_URL).")] = None,
+    lcm_url: LcmUrl = None,
     on_stand: Annotated[bool, typer.Option("--on-stand", help="Confirm the robot hangs on its stand, feet clear "
                                            "(needed on LCM).")] = False,
-    seed: Annotated[int, typer.Option(help="Seed of the random steps.")] = 0,
+    seed: Seed = DEFAULT_SEED,
+    json_out: Json = False,
 ) -> None:
-    """Send the identification excitation (3.25 s of steps, free swing, damping) and log the response."""
+    """Send the identification excitation (3.25 s of random steps, free swing, damping) and log the response."""
     from calibration.twin_id import excitation, simulate_log
 
+    check_writable(log, "LCM log")
+    check_text(twin_params, "twin parameter file")
+    if base not in ("fixed", "free"):
+        raise UserError("--base must be fixed or free")
     console = _console()
     cmds = excitation(seed)
     if simulate:
-        from eat_deploy.replay.twin_compare import make_twin
+        from sim_twin.log_replay import make_twin
         from sim_twin.twin_params import load_twin_params
 
         kwargs = load_twin_params(twin_params) if twin_params else {}
+        log.absolute().parent.mkdir(parents=True, exist_ok=True)
         n = simulate_log(log, make_twin(kwargs, None, base), cmds, settle_s=0.5)
-        console.print(f"simulated excitation: {n} events -> {log}")
-        return
-    if not on_stand:
-        raise UserError("the excitation swings the legs hard and lets them drop: hang the robot on its stand "
-                        "with the feet clear of the ground, then pass --on-stand")
-    _excite_live(console, cmds, log, lcm_url)
+        res = {"log": str(log), "simulated": True, "commands": len(cmds), "events": n,
+               "seconds": round(cmds[-1][0] + 0.02, 3), "seed": seed}
+        if not json_out:
+            console.print(f"simulated excitation: {n} events -> {log}")
+    else:
+        if not on_stand:
+            raise UserError("the excitation swings the legs hard and lets them drop: hang the robot on its stand "
+                            "with the feet clear of the ground, then pass --on-stand")
+        from eat_deploy.control.excite import excite_live
+        from eat_deploy.lcm_url import open_lcm
 
-
-def _excite_live(console, cmds, log: Path, lcm_url: str | None) -> None:
-    import time
-
-    import numpy as np
-
-    from eat_deploy.commands.run import open_lcm
-    from eat_deploy.control import safety
-    from eat_deploy.control.telemetry import LcmRecorder
-    from lcm_types.fast import encode_leg_control_command
-    from sim_twin import lcm_io
-
-    lc, url = open_lcm(lcm_url)
-    zero = np.zeros(12)
-    rec = LcmRecorder(log, lc, own_channels=("spi_debug_cmd",))
-
-    def send(q, kp, kd):
-        data = encode_leg_control_command(zero, zero, q, zero, zero, zero, zero, zero, kp, kd)
-        lc.publish("spi_debug_cmd", data)
-        rec.write("spi_debug_cmd", data)
-
-    console.print(f"excitation on {url or 'the default LCM URL'}: {cmds[-1][0] + 0.02:.2f} s")
-    t0 = time.monotonic()
-    try:
-        for t, q, kp, kd in cmds:
-            while (wait := t0 + t - time.monotonic()) > 0:
-                lcm_io.handle_timeout(lc, max(1, int(wait * 1000)))
-            send(q, kp, kd)
-    finally:
-        kp, kd = safety.damping_gains()
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            send(cmds[0][1], kp, kd)
-            lcm_io.handle_timeout(lc, 20)
-        rec.close()
-    console.print(f"done; log {log}")
+        lc, url = open_lcm(lcm_url)
+        if not json_out:
+            console.print(f"excitation on {url or 'the default LCM URL'}: {cmds[-1][0] + 0.02:.2f} s")
+        res = {"simulated": False, "lcm_url": url, "seed": seed, **excite_live(cmds, log, lc)}
+        if not json_out:
+            console.print(f"done; log {log}")
+    if json_out:
+        print(json.dumps(res), flush=True)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -8,10 +8,13 @@ from pathlib import Path
 
 import typer
 
+from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Json, Seed, Threads
 from eat_deploy.errors import UserError
+from eat_deploy.paths import check_writable
 
 
 def _threads(n: int) -> None:
+    """torch's thread count (0 leaves torch's own default)."""
     import torch
 
     if n:
@@ -64,19 +67,22 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         hidden: str = typer.Option("512,512,256", help="EABC hidden layers"),
         shapes: str = typer.Option("", help="train only on these shapes of the dataset (ld8, 'T,F,H;...')"),
         max_trajectories: int = typer.Option(0, help="use at most this many trajectories per shape"),
-        seed: int = typer.Option(0),
+        seed: Seed = DEFAULT_SEED,
         emb_noise: str = typer.Option("0", help="embodiment jitter in metres added to e per window: one sigma, "
                                       "or torso,front,hind (0: off)"),
         save_every: int = typer.Option(250),
-        threads: int = typer.Option(0, help="torch threads per process (0: torch default)"),
+        threads: int = typer.Option(0, "--threads", min=0, help="torch threads per process (0: torch's own "
+                                    "default, which follows OMP_NUM_THREADS: torchrun sets it per rank, so DDP "
+                                    "ranks do not oversubscribe the cores; else one thread per core)"),
         device: str = typer.Option("auto", help="auto (CUDA when present) | cpu | cuda"),
         resume: bool = typer.Option(False, help="continue from the checkpoint in --out"),
         overwrite: bool = typer.Option(False, help="start over even if --out holds a checkpoint"),
-        as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+        as_json: Json = False,
     ) -> None:
         """Train EAT, the vanilla Transformer or EABC on an expert dataset (torchrun for DDP)."""
         from eat_deploy.learning.train import TrainConfig, train
 
+        check_writable(out, "checkpoint folder", folder=True)
         if (out / "train_state.json").exists() and not (resume or overwrite):
             raise UserError(f"{out} already holds a training run: pass --resume to continue or --overwrite")
         if overwrite and out.exists():
@@ -111,17 +117,19 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         trials: int = typer.Option(3),
         agents: int = typer.Option(4, help="robots per cell and trial"),
         noisy: bool = typer.Option(False, help="double the friction / mass / push randomisation"),
-        seconds: float = typer.Option(20.0, help="episode length (1000 steps at 50 Hz)"),
-        seed: int = typer.Option(0),
-        threads: int = typer.Option(2, help="physics and torch threads"),
+        seconds: float = typer.Option(20.0, help="episode length (s): 1000 steps at 50 Hz"),
+        seed: Seed = DEFAULT_SEED,
+        threads: Threads = DEFAULT_THREADS,
         embodiment_input: str = typer.Option(None, help="clamp | raw: how e-conditioned policies see e outside "
                                              "their trained range (default: what each checkpoint says, clamp)"),
-        as_json: bool = typer.Option(False, "--json", help="print the result JSON on stdout"),
+        as_json: Json = False,
         out: Path = typer.Option(None, "--out", help="folder for eval.json and heatmap.png"),
     ) -> None:
         """Batched rollouts of policies over an embodiment grid: per-cell returns, heatmap, best per cell."""
         from eat_deploy.learning.evaluate import evaluate, write_outputs
 
+        if out is not None:
+            check_writable(out, "evaluation folder", folder=True)
         _threads(threads)
         res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
                        nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr),
@@ -143,19 +151,27 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         grid: str = typer.Option("paper80"),
         trials: int = typer.Option(3),
         agents: int = typer.Option(1, help="robots per cell and trial"),
-        seconds: float = typer.Option(20.0),
-        threads: int = typer.Option(2),
+        seconds: float = typer.Option(20.0, help="episode length (s)"),
+        threads: Threads = DEFAULT_THREADS,
         only: str = typer.Option("", help="comma-separated method names to evaluate (others: cache only)"),
         force: bool = typer.Option(False, help="re-evaluate even where a cached evaluation matches"),
+        as_json: Json = False,
     ) -> None:
         """Evaluate every method and ablation clean and noisy; write docs/results.md with heatmaps."""
         from eat_deploy.learning.report import report
 
+        check_writable(out, "results page")
         _threads(threads)
         res = report(runs, out, grid=grid, trials=trials, agents=agents, seconds=seconds, nthread=threads,
                      only=[s for s in only.split(",") if s], force=force,
                      log=lambda m: print(m, file=sys.stderr, flush=True))
-        print(json.dumps({"out": str(out), "methods": list(res["methods"]), "wall_s": res["wall_s"]}))
+        summary = {"out": str(out), "figures": str(Path(out).parent / "figures"), "methods": list(res["methods"]),
+                   "wall_s": res["wall_s"]}
+        if as_json:
+            print(json.dumps(summary))
+        else:
+            print(f"wrote {out} ({len(summary['methods'])} methods: {', '.join(summary['methods'])}; figures in "
+                  f"{summary['figures']}) in {res['wall_s']} s")
 
     @bench_app.command("policy")
     def bench_policy_cmd(
@@ -164,7 +180,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         horizon: int = typer.Option(20, help="H of the untrained stand-in when the policy is missing"),
         architecture: str = typer.Option("", help="WIDTH,LAYERS,MLP_RATIO: time an untrained banded EAT of this "
                                          "size instead of --policy (to size a model for a computer before training)"),
-        as_json: bool = typer.Option(False, "--json"),
+        as_json: Json = False,
     ) -> None:
         """One robot, one thread: ONNX Runtime cached step vs eager re-encoding of the window."""
         from eat_deploy.learning.bench import bench_policy

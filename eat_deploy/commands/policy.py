@@ -12,6 +12,9 @@ from pathlib import Path
 
 import typer
 
+from eat_deploy.cli_common import Json
+from eat_deploy.paths import check_writable
+
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     policy_app = typer.Typer(help="Policy checkpoints: the ONNX export the robot runs.", no_args_is_help=True)
@@ -24,11 +27,15 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @policy_app.command("export")
     def export_cmd(
         path: Path = typer.Argument(..., help="checkpoint folder (or a bundled policy's name)"),
-        as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+        as_json: Json = False,
     ) -> None:
         """(Re)write PATH/model.onnx from its hash-checked weights, check it against torch, record its SHA-256."""
+        from eat_deploy.control.setup import check_policy_files
         from eat_deploy.policy.export import export_checkpoint
 
+        folder = check_policy_files(path)
+        check_writable(folder / "model.onnx", "ONNX export")
+        check_writable(folder / "config.json", "policy config")
         res = export_checkpoint(path)
         if as_json:
             print(json.dumps(res))

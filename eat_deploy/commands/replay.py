@@ -1,14 +1,8 @@
 """``eat-deploy replay LOG``: summarise, republish, re-check the policy, plot, export, drive the twin.
 
-Exit codes (docs/replay.md), the first that applies:
-
-* 2: usage error (no such file, bad option or regex)
-* 4: ``--check-policy`` difference above ``--tolerance``
-* 5: nothing to compare (``--check-policy`` without policy telemetry, ``--twin`` without commands
-  or joint state)
-* 3: the log is damaged (the intact part was processed; where the damage is, is printed)
-* 1: internal error (reported in one line; ``--debug`` shows the traceback)
-* 0: otherwise
+Exit codes (:class:`eat_deploy.exit_codes.ExitCode`, docs/robot.md), the first that applies:
+USAGE (2), POLICY_DIFFERS (9), NOTHING_TO_COMPARE (10), DAMAGED_LOG (8), ERROR (1, in one line;
+``--debug`` shows the traceback), else OK (0).
 """
 
 from __future__ import annotations
@@ -20,17 +14,18 @@ from typing import Annotated
 
 import typer
 
+from eat_deploy.cli_common import Json, LcmUrl
 from eat_deploy.errors import UserError
-
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAMAGED, EXIT_POLICY_DIFF, EXIT_NOTHING = 0, 1, 2, 3, 4, 5
+from eat_deploy.exit_codes import ExitCode
+from eat_deploy.paths import check_text, check_writable
 
 
 def replay(
-    log: Annotated[Path, typer.Argument(help="LCM log (eat-deploy run --log, eat-deploy twin --record, lcm-logger).")],
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object (summary plus results).")] = False,
+    log: Annotated[Path, typer.Argument(help="LCM log (eat-deploy run --log, eat-deploy twin --log, lcm-logger).")],
+    json_out: Json = False,
     republish: Annotated[bool, typer.Option(help="Publish the log's messages on --lcm-url (as lcm-logplayer).")]
     = False,
-    lcm_url: Annotated[str | None, typer.Option(help="LCM URL for --republish; default $LCM_DEFAULT_URL.")] = None,
+    lcm_url: LcmUrl = None,
     speed: Annotated[float, typer.Option(help="Republish speed factor; <= 0: as fast as possible.")] = 1.0,
     channel: Annotated[str | None, typer.Option(help="Republish only channels fully matching this regex.")] = None,
     start: Annotated[float, typer.Option(help="Republish from this many seconds after the log's first event.")] = 0.0,
@@ -40,7 +35,7 @@ def replay(
                                                "diff against the logged commands.")] = False,
     policy: Annotated[str | None, typer.Option(help="Policy for --check-policy (name or checkpoint folder); "
                                          "default: the name in the telemetry.")] = None,
-    tolerance: Annotated[float, typer.Option(help="--check-policy: largest accepted |q_des| difference [rad].")] = 1e-4,
+    tolerance: Annotated[float, typer.Option(help="--check-policy: largest accepted |q_des| difference (rad).")] = 1e-4,
     plot: Annotated[Path | None, typer.Option(help="Write PNG plots into this folder.")] = None,
     export_mcap: Annotated[Path | None, typer.Option(help="Write an MCAP file (JSON messages, JSON schemas).")] = None,
     export_csv: Annotated[Path | None, typer.Option(help="Write one CSV per channel into this folder.")] = None,
@@ -50,7 +45,7 @@ def replay(
     embodiment: Annotated[str | None, typer.Option(help="--twin: T,F,H of the robot (default: the telemetry's, "
                                              "else stock).")] = None,
     base: Annotated[str, typer.Option(help="--twin: free (robot on the ground) or fixed (on a stand).")] = "free",
-    segment: Annotated[float, typer.Option(help="--twin: segment length [s]; each starts from the logged state.")]
+    segment: Annotated[float, typer.Option(help="--twin: segment length (s); each starts from the logged state.")]
     = 0.5,
     debug: Annotated[bool, typer.Option(help="Show tracebacks of internal errors.")] = False,
 ) -> None:
@@ -69,7 +64,7 @@ def replay(
         if debug:
             raise
         console.print(f"[bold red]error:[/] internal error: {type(exc).__name__}: {exc} (--debug for details)")
-        raise typer.Exit(EXIT_ERROR) from None
+        raise typer.Exit(ExitCode.ERROR) from None
     raise typer.Exit(code)
 
 
@@ -85,12 +80,18 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
             raise UserError(f"--channel {channel!r} is not a valid regex: {exc}") from None
     if base not in ("free", "fixed"):
         raise UserError("--base must be free or fixed")
+    check_outputs(plot, export_mcap, export_csv)
+    check_text(twin_params, "twin parameter file")
+    if check_policy and policy is not None:
+        from eat_deploy.control.setup import check_policy_files
+
+        check_policy_files(policy)
     scan = scan_user_log(log)
     out = summarise(scan)
     events = scan.events
     if not json_out:
         print_summary(console, out)
-    code = EXIT_DAMAGED if scan.damaged else EXIT_OK
+    code = ExitCode.DAMAGED_LOG if scan.damaged else ExitCode.OK
     if scan.damaged and not json_out:
         console.print(f"[yellow]continuing with the {len(events)} readable events[/]")
 
@@ -129,7 +130,7 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
         except NothingToCompare as exc:
             out["check_policy_error"] = str(exc)
             console.print(f"[bold red]check-policy:[/] {exc}")
-            code = EXIT_NOTHING
+            code = ExitCode.NOTHING_TO_COMPARE
         else:
             out.update(res)
             if not json_out:
@@ -139,7 +140,7 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
                               f"{res['mean_abs_diff']:.3g} rad (tolerance {tolerance:g})")
                 console.print("per joint max: " + " ".join(f"{v:.2g}" for v in res["per_joint_max"]))
             if not res["passed"]:
-                code = EXIT_POLICY_DIFF
+                code = ExitCode.POLICY_DIFFERS
 
     if twin:
         from eat_deploy.replay.twin_compare import NoTrajectory, compare
@@ -155,8 +156,8 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
         except NoTrajectory as exc:
             out["twin_error"] = str(exc)
             console.print(f"[bold red]twin:[/] {exc}")
-            if code != EXIT_POLICY_DIFF:
-                code = EXIT_NOTHING
+            if code != ExitCode.POLICY_DIFFERS:
+                code = ExitCode.NOTHING_TO_COMPARE
         else:
             out["twin"] = res
             if not json_out:
@@ -167,7 +168,7 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
                     console.print(f"  {name:8s} rms {rms:.4g}  max {mx:.4g} rad")
 
     if republish:
-        from eat_deploy.commands.run import open_lcm
+        from eat_deploy.lcm_url import open_lcm
         from eat_deploy.replay.republish import republish as do_republish
 
         lc, url = open_lcm(lcm_url)
@@ -181,10 +182,20 @@ def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, l
         if not json_out:
             console.print(f"republished {res['published']} messages ({res['loops']} pass(es))")
 
-    out["exit_code"] = code
+    out["exit_code"] = int(code)
     if json_out:
         print(json.dumps(_finite(out), default=_json_default, allow_nan=False), flush=True)
     return code
+
+
+def check_outputs(plot: Path | None, export_mcap: Path | None, export_csv: Path | None) -> None:
+    """Every output can be written, before the log is read (one line, exit 2)."""
+    if plot is not None:
+        check_writable(plot, "plots", folder=True)
+    if export_mcap is not None:
+        check_writable(export_mcap, "MCAP file")
+    if export_csv is not None:
+        check_writable(export_csv, "CSV files", folder=True)
 
 
 def _finite(v):
@@ -201,18 +212,20 @@ def _finite(v):
 
 
 def _embodiment(text: str | None, events):
+    """--embodiment, else the one in the log's telemetry, else the default (STOCK)."""
+    from eat_deploy.control.setup import default_embodiment, parse_embodiment
     from eat_deploy.replay.check_policy import extract_steps
-    from sim_twin.embodiment import STOCK, Embodiment, EmbodimentError
+    from sim_twin.embodiment import Embodiment, EmbodimentError
 
-    try:
-        if text:
-            return Embodiment.parse(text)
-        steps, _ = extract_steps(events)
-        if steps:
+    if text:
+        return parse_embodiment(text)
+    steps, _ = extract_steps(events)
+    if steps:
+        try:
             return Embodiment.from_sequence(steps[0].embodiment)
-    except EmbodimentError as exc:
-        raise UserError(str(exc)) from None
-    return STOCK
+        except EmbodimentError as exc:
+            raise UserError(f"the log's telemetry embodiment: {exc}; pass --embodiment T,F,H") from None
+    return default_embodiment()
 
 
 def _json_default(v):

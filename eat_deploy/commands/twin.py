@@ -3,63 +3,74 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from eat_deploy.cli_common import DEFAULT_RT_PRIORITY, DEFAULT_SEED, Json, LcmUrl, Log, Seed
 from eat_deploy.errors import UserError
-
-
-def _parse_embodiment(text: str):
-    from sim_twin.embodiment import Embodiment, EmbodimentError
-
-    try:
-        return Embodiment.parse(text)
-    except EmbodimentError as exc:
-        raise UserError(str(exc)) from None
+from eat_deploy.paths import check_text, check_writable
 
 
 def twin(
-    embodiment: Annotated[
-        str, typer.Option(help="T,F,H in metres (torso, front tibia, hind tibia).")
-    ] = "0.30,0.195,0.195",
+    embodiment: Annotated[str | None, typer.Option(
+        help="T,F,H in metres (torso, front tibia, hind tibia); default: the stock Mini Cheetah, "
+        "0.30,0.195,0.195.")] = None,
     terrain: Annotated[str, typer.Option(help="flat or step (a step down ahead of the robot).")] = "flat",
-    step_height: Annotated[float, typer.Option(help="Step height [m] for --terrain step.")] = 0.10,
-    step_distance: Annotated[float, typer.Option(help="Distance from the start to the step edge [m].")] = 0.5,
+    step_height: Annotated[float, typer.Option(help="Step height (m) for --terrain step.")] = 0.10,
+    step_distance: Annotated[float, typer.Option(help="Distance from the start to the step edge (m).")] = 0.5,
     friction: Annotated[float, typer.Option(help="Ground friction coefficient.")] = 1.0,
-    lcm_url: Annotated[str | None, typer.Option(help="LCM URL; default $LCM_DEFAULT_URL, else LCM's host-only "
-                                                "default (udpm, ttl=0).")] = None,
+    lcm_url: LcmUrl = None,
     seconds: Annotated[float | None, typer.Option(help="Stop after this much simulated time.")] = None,
     realtime: Annotated[
         bool, typer.Option("--realtime/--free-run", help="Pace to the wall clock, or run free.")
     ] = True,
     lockstep: Annotated[bool, typer.Option(help="Deterministic: simulate 20 ms, publish eat_twin_status, wait for "
                                            "the controller's command.")] = False,
-    seed: Annotated[int, typer.Option(help="Seed of the sensor noise.")] = 0,
-    noise: Annotated[bool, typer.Option(help="Add Cheetah-Software's IMU noise.")] = False,
-    latency_ms: Annotated[float, typer.Option(help="Command latency [ms].")] = 0.0,
-    dt: Annotated[float | None, typer.Option(help="Physics step [s] (default 0.00025).")] = None,
+    seed: Seed = DEFAULT_SEED,
+    noise: Annotated[bool, typer.Option(help="Add Cheetah-Software's IMU noise (seeded by --seed).")] = False,
+    latency_ms: Annotated[float, typer.Option(help="Command latency (ms).")] = 0.0,
+    dt: Annotated[float | None, typer.Option(help="Physics step (s) (default 0.00025).")] = None,
     params: Annotated[Path | None, typer.Option(help="Twin parameter file from `eat-deploy calibrate twin`.")] = None,
-    record: Annotated[Path | None, typer.Option(help="Write every message in and out to this LCM log.")] = None,
+    log: Log = None,
     viewer: Annotated[bool, typer.Option(help="Open the MuJoCo viewer (needs a display).")] = False,
     quiet: Annotated[bool, typer.Option(help="No status line.")] = False,
-    rt_priority: Annotated[int, typer.Option(min=0, max=99, help="SCHED_FIFO priority 1-99 (an rtprio limit or "
-                                             "CAP_SYS_NICE, docs/robot.md#real-time-priority); refused: a warning "
-                                             "and normal priority. 0: normal. Keeps the 2 ms publishing steady on a "
-                                             "loaded computer.")] = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="At exit, print one JSON object: simulated time, "
+                                           "commands taken and rejected, fallen, the log.")] = False,
+    rt_priority: Annotated[int, typer.Option(
+        "--rt-priority", min=0, max=99,
+        help="SCHED_FIFO priority 1-99 (an rtprio limit or CAP_SYS_NICE, docs/robot.md#real-time-priority); "
+        "refused: a warning and normal priority. 0: normal. Keeps the 2 ms publishing steady on a loaded "
+        "computer.")] = DEFAULT_RT_PRIORITY,
+    robot_estimate: Annotated[bool, typer.Option(
+        "--robot-estimate/--cheater", help="state_estimator carries the robot's own estimate (sim_twin.estimator) "
+        "or ground truth (cheater mode, the default until the policies are retrained on the estimate; "
+        "docs/twin.md).")] = False,
+    allow_network: Annotated[bool, typer.Option(
+        "--allow-network", help="Allow a udpm URL with ttl > 0 (the twin's fake robot state then leaves this "
+        "host, where a robot's controller could take it for the robot).")] = False,
 ) -> None:
     """Run the MuJoCo twin behind the Mini Cheetah's LCM channels (headless by default)."""
     from rich.console import Console
     from rich.markup import escape
 
-    from sim_twin.server import TwinServer, lcm_instance
+    from eat_deploy.control.setup import default_embodiment, parse_embodiment
+    from eat_deploy.lcm_url import open_lcm
+    from sim_twin.lcm_net import network_refusal
+    from sim_twin.server import TwinServer
     from sim_twin.terrain import Terrain
     from sim_twin.twin import TWIN_DT, SensorNoise, Twin
 
-    e = _parse_embodiment(embodiment)
+    problem = network_refusal(lcm_url, allow_network)  # before anything is built or opened
+    if problem:
+        raise UserError(problem)
+    if log is not None:
+        check_writable(log, "LCM log")
+    check_text(params, "twin parameter file")
+    e = parse_embodiment(embodiment) if embodiment is not None else default_embodiment()
+    quiet = quiet or json_out
     try:
         ground = Terrain(terrain, step_height, step_distance, friction)
     except ValueError as exc:
@@ -70,10 +81,12 @@ def twin(
 
         kwargs = load_twin_params(params)
     sim = Twin(e, ground, dt=dt or TWIN_DT, latency_s=kwargs.pop("latency_s", latency_ms / 1000.0),
-               noise=SensorNoise() if noise else None, seed=seed, **kwargs)
-    url = lcm_url or os.environ.get("LCM_DEFAULT_URL")
-    lc = lcm_instance(url)
-    server = TwinServer(sim, lc, record=record)
+               noise=SensorNoise() if noise else None, seed=seed,
+               estimator="robot" if robot_estimate else "cheater", **kwargs)
+    lc, url = open_lcm(lcm_url)
+    if log is not None:
+        log.absolute().parent.mkdir(parents=True, exist_ok=True)
+    server = TwinServer(sim, lc, record=log)
     console = Console(stderr=True, highlight=False)
     from eat_deploy.realtime import refused_priority_line, set_realtime_priority
 
@@ -104,7 +117,7 @@ def twin(
             _inner(srv, elapsed)
             viewer_handle.sync()
 
-    def on_sigterm(signum, frame):  # finish the --record log cleanly when killed politely
+    def on_sigterm(signum, frame):  # finish the --log log cleanly when killed politely
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_sigterm)
@@ -117,14 +130,20 @@ def twin(
         server.close()
         if viewer_handle is not None:
             viewer_handle.close()
-    if not quiet:
+    result = {"embodiment": e.to_list(), "terrain": terrain, "pacing": pacing, "estimator": sim.estimator,
+              "sim_time_s": round(sim.time, 4),
+              "commands": server.stats.commands, "bad_commands": server.stats.bad_commands,
+              "fallen": bool(sim.fallen()), "log": str(log) if log else None}
+    if json_out:
+        print(json.dumps(result), flush=True)
+    elif not quiet:
         console.print(f"\ntwin: stopped at sim {sim.time:.2f} s, {server.stats.commands} commands, "
-                      f"{server.stats.bad_commands} rejected" + (f", log {record}" if record else ""))
+                      f"{server.stats.bad_commands} rejected" + (f", log {log}" if log else ""))
 
 
 def bench_twin(
     seconds: Annotated[float, typer.Option(help="Simulated seconds per measurement.")] = 10.0,
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    json_out: Json = False,
     by_piece: Annotated[bool, typer.Option("--pieces", help="Time the loop's parts instead (µs).")] = False,
 ) -> None:
     """Real-time factor of the twin server loop (PD every step, robot publishing rates), one core."""

@@ -5,7 +5,9 @@ form (it builds the observations with the one builder and maps actions with the 
 and add what the controller does between the two: the action check
 (:func:`eat_deploy.control.policy_step.act_batch`) and the clamp of the PD targets into the joint
 limits and the per-step rate limit (:func:`eat_deploy.control.safety.clamp_q_des`).  The clamp
-starts each episode from the default pose, the stand the controller hands over from.
+starts each episode from the default pose, the stand the controller hands over from.  ``command``
+(vx, vy, yaw rate), one for all robots or one row each, is held fixed for every episode: an evaluation
+condition; without it the env's own (the forward command, or sampled ones in training configs).
 """
 
 from __future__ import annotations
@@ -25,9 +27,9 @@ class ClampedEnv(LeggedEnv):
     """A :class:`LeggedEnv` whose PD targets go through the safety clamp, observing what ``spec`` says."""
 
     def __init__(self, embodiments: list[Embodiment], spec: ObsSpec, cfg: EnvConfig = EnvConfig(),
-                 rand: Randomization = Randomization(), seed: int = 0) -> None:
+                 rand: Randomization = Randomization(), seed: int = 0, command: np.ndarray | None = None) -> None:
         cfg = dataclasses.replace(cfg, observe_command=spec.takes_command)
-        super().__init__(embodiments, cfg=cfg, rand=rand, seed=seed)
+        super().__init__(embodiments, cfg=cfg, rand=rand, seed=seed, command=command)
         self.q_des = np.tile(robot.DEFAULT_POSE, (self.num_envs, 1))
         #: policy steps per robot on which the clamp changed a target
         self.clamped_steps = np.zeros(self.num_envs, dtype=np.int64)

@@ -1,30 +1,33 @@
-"""The onboard controller: wait, stand up, wait for go, run the policy at 50 Hz, end in damping.
+"""The onboard controller: wait, stand up, wait for go, run the policy at 50 Hz, end with the soft stop.
 
 The sequence (one :class:`Controller`, driven one step at a time by a runner,
 :mod:`eat_deploy.control.runners`):
 
-1. **waiting**: nothing is sent until fresh ``leg_control_data`` *and* ``state_estimator``
-   arrive; no fresh state within ``wait_timeout`` -> refuse (exit 3).  A tilted robot
-   (|roll| or |pitch| >= 0.5 rad) is refused too (exit 3).
+1. **waiting**: nothing is sent until fresh ``leg_control_data`` *and* ``state_estimator`` arrive
+   and, through the guard (``ControllerConfig.guarded``), an ``eat_guard_status`` in mode *waiting*;
+   none within ``wait_timeout`` -> refuse (exit 3).  A tilted robot is refused too (exit 3), and so
+   are two publishers of the state (a :class:`sim_twin.lcm_net.PublisherWatch`, udpm only).
 2. **standing up**: a minimum-jerk interpolation from the measured pose to the default
    stand pose (``sim_twin.robot.DEFAULT_POSE``) at the stand gains, taking at least
    ``stand_min_s`` and at most ``stand_rate`` rad/s on average per joint.
 3. **ready**: hold the stand until the operator's go (Enter, gamepad A/Start, or ``--yes``).
 4. **policy**: every 20 ms the one policy step (:mod:`eat_deploy.control.policy_step`:
-   observation, policy, action check, PD targets, clamp), published on ``spi_debug_cmd``.
+   observation, policy, action check, PD targets, clamp), sent to the guard on ``eat_run_cmd``
+   (:mod:`eat_deploy.control.guard_link`) or, without a guard, on ``spi_debug_cmd``.
    ``--seconds N`` counts time in this phase only.
-5. **damping**: kp 0, kd 1.0 for ``damping_s``, then **stopped**.  Every safety event, the
-   end of ``--seconds``, a gamepad stop (B/Back) and Ctrl-C all end here.
+5. **stopping** (telemetry mode 4): the soft stop, then damping for ``damping_s``, then **stopped**
+   (:mod:`eat_deploy.control.endings`).  Every safety event, the end of ``--seconds``, a gamepad stop
+   (B/Back) and Ctrl-C all end here.
 
-Through phases 2-4 every step checks staleness (50 ms) and tilt; between steps the runner
-calls :meth:`Controller.watchdog` at the instant the state would become stale.  The sender
-never goes silent without damping: the stock robot holds the last command forever.
+Through phases 2-4 every step checks staleness (50 ms), tilt and joint speed (and the guard's status);
+between steps the runner calls :meth:`Controller.watchdog` at the instant the state would become stale.
+The sender never goes silent without damping (the stock robot holds the last command forever), except
+through the guard on stale state, where the guard answers the silence.
 """
 
 from __future__ import annotations
 
 import collections
-import enum
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,11 +37,16 @@ import numpy as np
 
 from calibration.joints import command_offsets
 from eat_deploy.control import policy_step, safety
+from eat_deploy.control.endings import Endings
+from eat_deploy.control.guard_link import GuardLink
+from eat_deploy.control.modes import Mode
 from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import COMMAND, StateStore
+from eat_deploy.control.soft_stop import SoftStop, min_jerk
+from eat_deploy.control.state import COMMAND, LEG_DATA, StateStore
 from eat_deploy.control.summary import EventRecord, Stats, run_summary
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
+from eat_deploy.exit_codes import ExitCode
 from eat_deploy.policy.base import PolicyError
 from lcm_types.fast import encode_leg_control_command
 from sim_twin import robot
@@ -48,40 +56,6 @@ PERIOD_S = 0.02
 #: a step whose command goes out more than half a period late is a deadline miss
 MISS_LATENESS_S = PERIOD_S / 2
 _ZERO12 = np.zeros(robot.NUM_JOINTS)
-
-
-class Mode(enum.IntEnum):
-    """``eat_telemetry_t.mode``."""
-
-    WAITING = 0
-    STANDING_UP = 1
-    READY = 2
-    POLICY = 3
-    DAMPING = 4
-    STOPPED = 5
-
-
-class ExitCode(enum.IntEnum):
-    """Exit codes of ``eat-deploy run`` / ``demo`` (docs/robot.md)."""
-
-    OK = 0
-    ERROR = 1
-    USAGE = 2
-    REFUSED = 3
-    STALE = 4
-    TILT = 5
-    BAD_ACTION = 6
-    OVERRUN = 7
-    INTERRUPTED = 130
-
-
-_EVENT_EXIT = {
-    SafetyEvent.STALE_STATE: ExitCode.STALE,
-    SafetyEvent.TILT: ExitCode.TILT,
-    SafetyEvent.NON_FINITE: ExitCode.BAD_ACTION,
-    SafetyEvent.JOINT_POSITION_LIMIT: ExitCode.BAD_ACTION,
-    SafetyEvent.INFERENCE_OVERRUN: ExitCode.OVERRUN,
-}
 
 
 @dataclass
@@ -104,14 +78,15 @@ class ControllerConfig:
     inference_limit_s: float | None = safety.INFERENCE_LIMIT_S
     #: joint zero offsets [rad] from ``eat-deploy calibrate joints`` (measured - true); None: zeros
     joint_offsets: np.ndarray | None = None
+    #: commands go to ``eat-deploy guard`` on eat_run_cmd (False: straight to spi_debug_cmd, ``--no-guard``)
+    guarded: bool = False
+    #: geofence radius [m] around where the policy started (None: off)
+    radius: float | None = None
+    #: with a publisher watch, stay waiting at least this long watching the state's senders [s]
+    watch_min_s: float = 0.1
 
 
-def min_jerk(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
-
-
-class Controller:
+class Controller(Endings):
     """The controller state machine; a runner calls :meth:`step` every period."""
 
     def __init__(
@@ -123,6 +98,7 @@ class Controller:
         clock: Callable[[], float] = time.monotonic,
         recorder: LcmRecorder | None = None,
         log: Callable[[str], None] | None = None,
+        watch=None,
     ) -> None:
         self.lc = lc
         self.policy = policy
@@ -137,6 +113,13 @@ class Controller:
         self._sent: collections.deque[bytes] = collections.deque(maxlen=256)
         self.foreign_commands = 0
         self._cmd_sub = lc.subscribe(COMMAND, self._on_command)
+        #: the guard's side (None: --no-guard); its spi_debug_cmd messages are expected, not a second sender
+        self.guard = GuardLink(lc, clock) if self.config.guarded else None
+        self.guard_commands = 0
+        #: a ``sim_twin.lcm_net.PublisherWatch`` on the state channel while waiting (None: memq, file, lock step)
+        self.watch = watch
+        self.soft_stop: SoftStop | None = None
+        self._damping_since: float | None = None
         self.telemetry = Telemetry(lc, getattr(policy, "name", "policy"), embodiment.as_array(), recorder)
         self.mode = Mode.WAITING
         self.exit_code: ExitCode | None = None
@@ -154,7 +137,6 @@ class Controller:
         self._stand_T = 1.0
         self._policy_t0: float | None = None
         self._policy_t_last: float | None = None
-        self._damp_t0 = 0.0
         self._go = False
         self._last_pad_go = True  # a button held at start-up is not a press
         self._last_action = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
@@ -164,7 +146,7 @@ class Controller:
         self._p0: np.ndarray | None = None
         self._distance_final: float | None = None
         self._last_tick_wall: float | None = None
-        self._interrupt = False
+        self._interrupts = 0
         self.obs_spec = self._read_obs_spec()
         if not self.done:
             self._check_embodiment()
@@ -205,11 +187,22 @@ class Controller:
 
     def close(self) -> None:
         self.state.close()
+        self._close_watch()
+        if self.guard is not None:
+            self.guard.close()
         if self._cmd_sub is not None:
             self.lc.unsubscribe(self._cmd_sub)
             self._cmd_sub = None
 
+    def _close_watch(self) -> None:
+        if self.watch is not None:
+            self.watch.close()
+            self.watch = None
+
     def _on_command(self, channel: str, data: bytes) -> None:
+        if self.guard is not None:  # the guard alone publishes spi_debug_cmd
+            self.guard_commands += 1
+            return
         try:
             self._sent.remove(data)  # one of ours, looped back
         except ValueError:
@@ -232,12 +225,13 @@ class Controller:
         self._go = True
 
     def interrupt(self) -> None:
-        """Ctrl-C: safe to call from a signal handler; acted on at the next step or wake-up."""
-        self._interrupt = True
+        """Ctrl-C: safe to call from a signal handler; acted on at the next step or wake-up (the soft stop;
+        a second one during it damps at once)."""
+        self._interrupts += 1
 
     @property
     def interrupted(self) -> bool:
-        return self._interrupt
+        return self._interrupts > 0
 
     def elapsed(self, now: float) -> float:
         return 0.0 if self._t0 is None else now - self._t0
@@ -258,16 +252,13 @@ class Controller:
         if self._last_tick_wall is not None and self.mode == Mode.POLICY:
             self.stats.period_ms.append((wall - self._last_tick_wall) * 1e3)
         self._last_tick_wall = wall
-        if self._interrupt and self.mode not in (Mode.DAMPING, Mode.STOPPED):
+        if self._interrupts and self.mode not in (Mode.DAMPING, Mode.STOPPED):
             self._stop(ExitCode.INTERRUPTED, "interrupted (Ctrl-C)", now)
             return
         if self.mode == Mode.STOPPED:
             return
         if self.mode == Mode.DAMPING:
-            self._send_damping(now)
-            if now - self._damp_t0 >= self.config.damping_s - 1e-9:
-                self.mode = Mode.STOPPED
-                self.telemetry.send(mode=Mode.STOPPED, q_des=self._q_des)
+            self._step_stopping(now)
             return
         self._update_fell()
         fresh = safety.check_staleness(now, self.state.state_received_at(), self.config.stale_timeout)
@@ -281,9 +272,14 @@ class Controller:
         """Standing up, ready, policy: every step is checked first."""
         if not fresh.ok:
             return self.trip(fresh, now)
+        if self.guard is not None and (why := self._guard_problem(now)) is not None:
+            return self._guard_ended(now, *why)
         tilt = safety.check_tilt(self.state.estimate.rpy)
         if not tilt.ok:
             return self.trip(tilt, now)
+        speed = safety.check_joint_velocity(self.state.leg.qd)
+        if not speed.ok:
+            return self.trip(speed, now)
         pad_go, pad_stop = self._gamepad_edges()
         if pad_stop:
             self.events.append(
@@ -324,19 +320,34 @@ class Controller:
         if self.foreign_commands:
             self.refuse(
                 f"another process is already publishing {COMMAND} ({self.foreign_commands} messages); "
-                "stop it first (GUI debug panel, a second eat-deploy run); nothing was sent",
+                "stop it first (GUI debug panel, a second eat-deploy run, a guard: then leave out --no-guard); "
+                "nothing was sent",
             )
             return
+        if self.watch is not None:
+            self.watch.poll()
+            if (why := self.watch.second_publisher(LEG_DATA)) is not None:
+                return self.refuse(f"refusing to start: {why}")
+        late = self.elapsed(now) > self.config.wait_timeout
         if not fresh.ok:
-            if self.elapsed(now) > self.config.wait_timeout:
+            if late:
                 self.refuse(f"no fresh state within {self.config.wait_timeout:g} s: {fresh.detail}", now)
             else:
                 self.telemetry.send(mode=Mode.WAITING)
             return
+        if self.guard is not None and self.guard.not_ready() is not None:
+            if late:
+                self.refuse(self.guard.refusal(self.config.wait_timeout), now)
+            else:
+                self.telemetry.send(mode=Mode.WAITING)
+            return
+        if self.watch is not None and self.elapsed(now) < self.config.watch_min_s - 1e-9:
+            return self.telemetry.send(mode=Mode.WAITING)  # one state sender heard so far: listen a little longer
         tilt = safety.check_tilt(self.state.estimate.rpy)
         if not tilt.ok:
             self.refuse(f"refusing to start: {tilt.detail}", now)
             return
+        self._close_watch()
         q0 = np.clip(self.state.leg.q, safety.JOINT_LOWER, safety.JOINT_UPPER)
         self._stand_q0 = q0
         self._q_des = q0.copy()
@@ -363,6 +374,9 @@ class Controller:
             self._policy_t_last = now
             self._stop(ExitCode.OK, f"completed {self.config.seconds:g} s", now)
             return
+        fence = safety.check_distance(self.state.estimate.p, self._p0, self.config.radius)
+        if not fence.ok:
+            return self.trip(fence, now)
         leg, est = self.state.leg, self.state.estimate
         obs = self.obs_spec.observe(est.v_body, est.omega_body, est.quat, leg.q, leg.qd, self._last_action)
         r = policy_step.step(self.policy, obs, self._q_des)
@@ -411,16 +425,25 @@ class Controller:
             distance_m=self.distance(),
         )
 
-    def _send_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
+    def _send_command(self, q_des: np.ndarray, kp: np.ndarray, kd: np.ndarray, mode: int | None = None) -> None:
+        """One command: to the guard on eat_run_cmd (with the sequence number), else on spi_debug_cmd."""
         q_wire = command_offsets(q_des, self.config.joint_offsets) if self.config.joint_offsets is not None else q_des
-        data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12, kp, kd)
-        self._sent.append(data)
-        self.telemetry.publish(COMMAND, data)
+        if self.guard is not None:
+            self.guard.send(self.mode if mode is None else mode, q_wire, kp, kd)
+        else:
+            data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12,
+                                              kp, kd)
+            self._sent.append(data)
+            self.telemetry.publish(COMMAND, data)
         self.commands_sent += 1
 
     def _send_damping(self, now: float, event: int = 0) -> None:
         kp, kd = safety.damping_gains()
         q = self.state.leg.q if self.state.leg is not None else self._q_des
+        self._send_stop_target(q, kp, kd, now, event)
+
+    def _send_stop_target(self, q, kp, kd, now: float, event: int = 0) -> None:
+        self._q_des = np.asarray(q, dtype=np.float64).copy()
         self._send_command(q, kp, kd)
         leg = self.state.leg
         self.telemetry.send(
@@ -432,52 +455,10 @@ class Controller:
             distance_m=self.distance(),
         )
 
-    # --- endings ------------------------------------------------------------------------------------
-    def trip(
-        self, check: safety.Check, now: float | None = None, *, action=None, exit_code: ExitCode | None = None
-    ) -> None:
-        """A safety event: record it, send damping now, end with the event's exit code."""
-        now = self.clock() if now is None else now
-        if self.mode in (Mode.DAMPING, Mode.STOPPED):
-            return
-        code = exit_code or _EVENT_EXIT.get(check.event, ExitCode.ERROR)
-        if check.event == SafetyEvent.TILT:
-            self.fell = True
-        self.events.append(
-            EventRecord(int(check.event), check.event.label, check.detail, self.mode.name.lower(), self.elapsed(now))
-        )
-        self.log(f"SAFETY: {check.event.label}: {check.detail} -> damping")
-        if action is not None:
-            self._last_action = np.asarray(action, dtype=np.float32)
-        self._stop(code, f"{check.event.label}: {check.detail}", now, event=check.event)
-
-    def refuse(self, reason: str, now: float | None = None) -> None:
-        """Refuse to start: damping from ``now`` if anything was sent, else stop at once (exit 3)."""
-        self.log(f"refused to start: {reason}")
-        self.stop_reason = reason
-        self.exit_code = ExitCode.REFUSED
-        if now is None:  # refused before any step (embodiment): nothing was ever sent
-            self.mode = Mode.STOPPED
-            return
-        self._damp_t0 = now
-        self.mode = Mode.DAMPING
-        self._send_damping(now)
-
-    def _stop(self, code: ExitCode, reason: str, now: float, event: SafetyEvent = SafetyEvent.NONE) -> None:
-        if self.exit_code is None:
-            self.exit_code = code
-            self.stop_reason = reason
-        if self._policy_t0 is not None:
-            self._policy_t_last = self._policy_t_last if self._policy_t_last is not None else now
-            self._distance_final = self.distance()
-        self._damp_t0 = now
-        self.mode = Mode.DAMPING
-        self._send_damping(now, int(event))
-
     def watchdog(self, now: float | None = None) -> bool:
         """Between steps: trip on stale state at once (returns True when it tripped)."""
         now = self.clock() if now is None else now
-        if self._interrupt and self.mode not in (Mode.DAMPING, Mode.STOPPED):
+        if self._interrupts and self.mode not in (Mode.DAMPING, Mode.STOPPED):
             self._stop(ExitCode.INTERRUPTED, "interrupted (Ctrl-C)", now)
             return True
         if not self.active:

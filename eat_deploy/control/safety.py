@@ -221,3 +221,84 @@ STAND_KD = 1.0
 
 def stand_gains() -> tuple[np.ndarray, np.ndarray]:
     return np.full(robot.NUM_JOINTS, STAND_KP), np.full(robot.NUM_JOINTS, STAND_KD)
+
+
+# --- the guard's checks (eat-deploy guard; also for run) -------------------------------------------
+#: the joint-velocity limit: the no-load speed at the 24 V battery (``robot.NO_LOAD_SPEED``, 40 rad/s
+#: abad and hip, 25.7 knee).  The motors cannot drive a joint faster; a measured speed beyond it is an
+#: impact, a fall or an encoder fault, and the motor is then generating (measured in the twin: walking
+#: peaks at 16 rad/s hip, 19 rad/s knee)
+JOINT_VELOCITY_LIMIT = robot.NO_LOAD_SPEED
+#: the guard's gain limits: KP_MAX = the smallest spine torque clamp (17 N m) / MAX_TARGET_STEP_RAD,
+#: so one rate-limited target step never asks for more torque than the spine delivers (the stand's
+#: kp 40 passes); KD_MAX = twice the damping kd, the largest kd eat-deploy sends
+KP_MAX = float(robot.SPINE_TORQUE_LIMIT.min()) / MAX_TARGET_STEP_RAD
+KD_MAX = 2.0 * DAMPING_KD
+#: the gamepad stream (``interface``, ~60 Hz from Cheetah's GUI) is stale after this [s]: the
+#: operator's B/Back stop is then gone, so the guard takes over (same 50 ms as the state)
+GAMEPAD_STALE_TIMEOUT_S = STALE_TIMEOUT_S
+#: float32 rounding of targets on the wire (2.7 is 2.70000005 as a float32) [rad]
+TARGET_TOLERANCE_RAD = 1e-5
+
+
+def check_joint_velocity(qd: np.ndarray, limit: np.ndarray = JOINT_VELOCITY_LIMIT) -> Check:
+    """Joint-velocity trip (code 4): a measured |qd| beyond the no-load speed; non-finite trips too."""
+    qd = np.asarray(qd, dtype=np.float64)
+    finite = check_finite("qd", qd)
+    if not finite.ok:
+        return finite
+    over = np.abs(qd) - np.asarray(limit)
+    worst = int(np.argmax(over))
+    if over[worst] > 0:
+        lim = float(np.broadcast_to(limit, qd.shape)[worst])
+        return Check(
+            SafetyEvent.JOINT_VELOCITY_LIMIT,
+            f"{robot.JOINT_NAMES[worst]} at {qd[worst]:+.1f} rad/s (limit {lim:.1f} rad/s, the no-load speed)",
+        )
+    return OK
+
+
+def check_sequence(previous: int | None, current: int) -> Check:
+    """Sequence check (code 9): each number is the previous + 1; the first one (previous None) is free."""
+    if previous is None or current == previous + 1:
+        return OK
+    what = "repeated" if current == previous else "went back" if current < previous else "skipped"
+    return Check(SafetyEvent.SEQUENCE_ERROR, f"sequence {what}: {current} after {previous} (expected {previous + 1})")
+
+
+def check_distance(p: np.ndarray, origin: np.ndarray | None, radius: float | None) -> Check:
+    """Geofence (code 10): horizontal distance of ``p`` from ``origin`` beyond ``radius`` [m] (None: off)."""
+    if radius is None or origin is None:
+        return OK
+    d = float(np.hypot(p[0] - origin[0], p[1] - origin[1]))
+    if not np.isfinite(d):
+        return Check(SafetyEvent.NON_FINITE, "position is not finite")
+    if d > radius:
+        return Check(SafetyEvent.DISTANCE_LIMIT, f"{d:.2f} m from the start (radius {radius:g} m)")
+    return OK
+
+
+def check_joint_targets(q_des: np.ndarray, active: np.ndarray | None = None) -> Check:
+    """Targets inside the target limits (code 3), within float32 rounding; ``active``: joints with kp > 0
+    (a target under kp 0 acts on nothing).  ``q_des`` must be finite (checked before)."""
+    q = np.asarray(q_des, dtype=np.float64)
+    out = (q < JOINT_LOWER - TARGET_TOLERANCE_RAD) | (q > JOINT_UPPER + TARGET_TOLERANCE_RAD)
+    if active is not None:
+        out &= np.asarray(active, dtype=bool)
+    if np.any(out):
+        j = int(np.flatnonzero(out)[0])
+        return Check(
+            SafetyEvent.JOINT_POSITION_LIMIT,
+            f"target {robot.JOINT_NAMES[j]} = {q[j]:+.3f} rad outside [{JOINT_LOWER[j]:+.2f}, {JOINT_UPPER[j]:+.2f}]",
+        )
+    return OK
+
+
+def check_gains(kp: np.ndarray, kd: np.ndarray) -> str | None:
+    """None when 0 <= kp <= KP_MAX and 0 <= kd <= KD_MAX on every joint (finite, checked before), else why."""
+    for name, gains, top in (("kp", np.asarray(kp), KP_MAX), ("kd", np.asarray(kd), KD_MAX)):
+        bad = np.flatnonzero((gains < 0) | (gains > top))
+        if bad.size:
+            j = int(bad[0])
+            return f"{name} {robot.JOINT_NAMES[j]} = {gains[j]:.3g} outside [0, {top:.3g}]"
+    return None

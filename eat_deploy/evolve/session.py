@@ -488,7 +488,10 @@ class Session:
 
 
 def _raw_catalogue(path: Path | None) -> dict:
+    from eat_deploy.paths import check_text
+
     cat_path = Path(path) if path is not None else None
+    check_text(cat_path, "parts catalogue")  # a non-UTF-8 file is named, not a decoder's message
     load_catalogue(cat_path)  # validates, with file-specific messages
     from calibration.parts import DEFAULT_CATALOGUE
 

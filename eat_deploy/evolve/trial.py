@@ -142,7 +142,9 @@ def run_episode(policy, embodiment: Embodiment, spec: TrialSpec, start_before_ed
 
 # --- hardware: start `eat-deploy run` for the operator ----------------------------------------------
 def hardware_run_command(morphology: Path, log: Path, controller: str | None, seconds: float | None) -> list[str]:
-    """The ``eat-deploy run`` command line for one hardware trial (the operator still types the result)."""
+    """The ``eat-deploy run`` command line for one hardware trial (the operator still types the result).
+
+    Through the guard (no ``--no-guard``): on the robot the operator starts ``eat-deploy guard`` first."""
     cmd = [sys.executable, "-m", "eat_deploy.cli", "run", "--morphology", str(morphology), "--log", str(log), "--json"]
     if controller:
         cmd += ["--policy", controller]

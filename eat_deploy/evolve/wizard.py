@@ -81,7 +81,7 @@ class Wizard:
     def run(self) -> str:
         """Run until the stop rule; returns 'finished' or 'quit'."""
         s = self.s
-        self.c.print(f"evolution session {s.dir} ({s.config.mode}, controller {s.config.controller or '-'}, "
+        self.c.print(f"evolution session {s.dir} ({s.config.mode}, policy {s.config.controller or '-'}, "
                      f"budget {s.config.iterations} trials, seed {s.config.seed})")
         if s.trials:
             self.c.print(f"resuming: {len(s.trials)} trial(s) in the journal")
@@ -186,6 +186,9 @@ class Wizard:
         while True:
             run_info = None
             if self.hardware_launcher is not None:
+                self.c.print("before eat-deploy run: the SPI controller and `eat-deploy guard` run on the robot, "
+                             "Cheetah's GUI or the gamepad on the laptop (docs/robot.md, section 9); run refuses "
+                             "to start without the guard")
                 if self.ask_valid("start eat-deploy run for this build now? [y/n] > ", inputs.parse_yes_no):
                     run_info = self.hardware_launcher(s, build, index)
                     if run_info is not None:

@@ -100,8 +100,8 @@ def load_policy(name_or_path: str | Path, backend: str = "onnx") -> Policy:
         raise PolicyError(f"backend must be one of {BACKENDS}, got {backend!r}")
     path = resolve(name_or_path)
     try:
-        config = json.loads((path / "config.json").read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        config = json.loads((path / "config.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise PolicyError(f"{path / 'config.json'} is not a readable policy config: {exc}") from None
     if not isinstance(config, dict) or "kind" not in config:
         raise PolicyError(f"{path / 'config.json'} has no 'kind' field")

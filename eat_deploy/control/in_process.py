@@ -1,0 +1,52 @@
+"""The twin and the controller in one process over ``memq://`` (``eat-deploy demo`` and the tests).
+
+The same :class:`~eat_deploy.control.controller.Controller` as ``eat-deploy run``, in lock step
+with a :class:`~sim_twin.server.TwinServer` on one in-process LCM instance (nothing leaves the
+process): the twin simulates 20 ms, the controller steps, and so on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def build_in_process(
+    policy,
+    embodiment,
+    *,
+    seconds: float | None,
+    terrain: str = "flat",
+    seed: int = 0,
+    log: Path | None = None,
+    log_fn=None,
+    config_overrides: dict | None = None,
+):
+    """(loop, controller, server, recorder) for an in-process run; ``log`` records all traffic."""
+    import lcm
+
+    from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
+    from eat_deploy.control.runners import InProcessLoop
+    from eat_deploy.control.state import COMMAND
+    from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
+    from sim_twin.server import TwinServer
+    from sim_twin.terrain import Terrain
+    from sim_twin.twin import TWIN_DT, Twin
+
+    lc = lcm.LCM("memq://")
+    twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
+    server = TwinServer(twin, lc)
+    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
+    config = ControllerConfig(
+        **{"seconds": seconds, "auto_go": True, "inference_limit_s": None, **(config_overrides or {})}
+    )
+    ctrl = Controller(lc, policy, embodiment, config, clock=LockstepClock(config.period), recorder=recorder, log=log_fn)
+    return InProcessLoop(server, ctrl), ctrl, server, recorder
+
+
+def twin_summary(ctrl, server, wall_s: float) -> dict:
+    """The controller's summary plus what the twin saw: ``twin_fell`` (and ``fell`` if either fell)."""
+    summary = ctrl.summary()
+    summary["wall_s"] = round(wall_s, 2)
+    summary["twin_fell"] = bool(server.twin.fallen())
+    summary["fell"] = summary["fell"] or summary["twin_fell"]
+    return summary

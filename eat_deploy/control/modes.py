@@ -1,0 +1,34 @@
+"""The controller's modes (``eat_telemetry_t.mode``) and the exit code of each safety event."""
+
+from __future__ import annotations
+
+import enum
+
+from eat_deploy.control.safety import SafetyEvent
+from eat_deploy.exit_codes import ExitCode
+
+
+class Mode(enum.IntEnum):
+    """``eat_telemetry_t.mode``."""
+
+    WAITING = 0
+    STANDING_UP = 1
+    READY = 2
+    POLICY = 3
+    DAMPING = 4
+    STOPPED = 5
+
+
+#: the exit code of a trip on each event (others: ERROR)
+EVENT_EXIT = {
+    SafetyEvent.STALE_STATE: ExitCode.STALE,
+    SafetyEvent.TILT: ExitCode.TILT,
+    SafetyEvent.NON_FINITE: ExitCode.BAD_ACTION,
+    SafetyEvent.JOINT_POSITION_LIMIT: ExitCode.BAD_ACTION,
+    SafetyEvent.JOINT_VELOCITY_LIMIT: ExitCode.TILT,
+    SafetyEvent.DISTANCE_LIMIT: ExitCode.TILT,
+    SafetyEvent.INFERENCE_OVERRUN: ExitCode.OVERRUN,
+}
+
+
+__all__ = ["EVENT_EXIT", "Mode"]

@@ -108,6 +108,10 @@ def test_each_v2_bound_fails_on_its_own():
         why = gate.v2_failures({**ok, key: value})
         assert len(why) == 1 and why[0].startswith(key), (key, why)
     assert not gate.gate_passes({**ok, "vx_tracking_error_mps": 0.098}, margin=1.05)  # --refine's margin
+    # the screen (8 episodes) lets one clean fall through, but not a swing apex well short of the bound
+    assert gate.screen_passes({**ok, "fall_rate_clean": 0.125})
+    assert not gate.screen_passes({**ok, "fall_rate_clean": 0.25})
+    assert not gate.screen_passes({**ok, "swing_apex_median_m": 0.035})
 
 
 def test_gait_diagram_writes_a_png_with_four_foot_rows(tmp_path):

@@ -176,14 +176,15 @@ def test_run_without_guard_ends_in_the_soft_stop():
 
 
 @netns
-def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped():
+def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped(tmp_path):
+    log = tmp_path / "guarded.lcm"
     twin, wire = _twin(), Wire()
     guard = run = None
     try:
         wait_for_twin_state(URL, twin)
         guard = _guard()
         # first: a clean walk through the guard
-        run = _run("--seconds", "2", "--wait-timeout", "10")
+        run = _run("--seconds", "2", "--wait-timeout", "10", "--log", str(log))
         out, err = run.communicate(timeout=60)
         assert run.returncode == ExitCode.OK, err
         s = json.loads(out)
@@ -208,6 +209,12 @@ def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped():
             if p is not None:
                 _stop(p)
         wire.close()
+    # the guarded run's log replays: its eat_run_cmd commands are re-computed from its telemetry
+    check = subprocess.run([*CLI, "replay", str(log), "--check-policy", "--json"], capture_output=True, text=True,
+                           env=_env(), timeout=120)
+    assert check.returncode == ExitCode.OK, check.stderr
+    replayed = json.loads(check.stdout)
+    assert replayed["passed"] and replayed["commands_compared"] >= 95, replayed
     g = json.loads(gout)
     assert g["exit_code"] == ExitCode.TAKEOVER and g["reasons"] == ["silence"], g
     assert g["takeover_latency_ms"] <= 60.0, g

@@ -68,6 +68,7 @@ def run(
     from calibration.joints import OffsetError, describe, load_offsets
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
     from eat_deploy.control.dashboard import Dashboard
+    from eat_deploy.control.guard_link import RUN_COMMAND
     from eat_deploy.control.report import print_summary
     from eat_deploy.control.runners import run_lockstep, run_realtime
     from eat_deploy.control.setup import resolve_embodiment, resolve_policy, trained_shape_warning
@@ -99,7 +100,7 @@ def run(
     except OffsetError as exc:
         raise UserError(f"refusing to start: {exc}", ExitCode.REFUSED) from None
     lc, url = open_lcm(lcm_url)
-    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
+    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL)) if log else None
     config = ControllerConfig(
         seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation,
         joint_offsets=offsets if offsets.any() else None, guarded=not no_guard, radius=radius,

@@ -38,7 +38,7 @@ import numpy as np
 from calibration.joints import command_offsets
 from eat_deploy.control import policy_step, safety
 from eat_deploy.control.endings import Endings
-from eat_deploy.control.guard_link import GuardLink
+from eat_deploy.control.guard_link import RUN_COMMAND, GuardLink
 from eat_deploy.control.modes import Mode
 from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
@@ -429,7 +429,8 @@ class Controller(Endings):
         """One command: to the guard on eat_run_cmd (with the sequence number), else on spi_debug_cmd."""
         q_wire = command_offsets(q_des, self.config.joint_offsets) if self.config.joint_offsets is not None else q_des
         if self.guard is not None:
-            self.guard.send(self.mode if mode is None else mode, q_wire, kp, kd)
+            # through telemetry, so that --log records it when sent, in order with the telemetry
+            self.telemetry.publish(RUN_COMMAND, self.guard.encode(self.mode if mode is None else mode, q_wire, kp, kd))
         else:
             data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12,
                                               kp, kd)

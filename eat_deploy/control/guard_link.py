@@ -62,6 +62,10 @@ class GuardLink:
 
     def send(self, mode: int, q_wire: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
         """One command to the guard (``q_wire``: as on the wire, joint offsets applied)."""
+        self.lc.publish(RUN_COMMAND, self.encode(mode, q_wire, kp, kd))
+
+    def encode(self, mode: int, q_wire: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> bytes:
+        """The next command to the guard, encoded (with the next sequence number), for the caller to publish."""
         self.sequence += 1
         msg = eat_run_cmd_t()
         msg.timestamp_us = time.time_ns() // 1000
@@ -70,7 +74,7 @@ class GuardLink:
         msg.q_des = [float(v) for v in q_wire]
         msg.kp_joint = [float(v) for v in kp]
         msg.kd_joint = [float(v) for v in kd]
-        self.lc.publish(RUN_COMMAND, msg.encode())
+        return msg.encode()
 
     def not_ready(self) -> str | None:
         """Why ``run`` cannot start under the guard now (None: it waits for a sender)."""
@@ -104,4 +108,4 @@ class GuardLink:
         return self.status is None or now - self.status.received_at > STATUS_STALE_S
 
 
-__all__ = ["GuardLink", "GuardStatus", "LAST_COMMAND_MODE", "STATUS_STALE_S"]
+__all__ = ["GuardLink", "GuardStatus", "LAST_COMMAND_MODE", "RUN_COMMAND", "STATUS_STALE_S"]

@@ -25,6 +25,7 @@ def build_in_process(
     import lcm
 
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
+    from eat_deploy.control.guard_link import RUN_COMMAND
     from eat_deploy.control.runners import InProcessLoop
     from eat_deploy.control.state import COMMAND
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
@@ -35,7 +36,7 @@ def build_in_process(
     lc = lcm.LCM("memq://")
     twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
     server = TwinServer(twin, lc)
-    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, TELEMETRY_CHANNEL)) if log else None
+    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL)) if log else None
     config = ControllerConfig(
         **{"seconds": seconds, "auto_go": True, "inference_limit_s": None, **(config_overrides or {})}
     )

@@ -1,16 +1,16 @@
 """Re-run the logged policy on the logged observations and diff against the logged commands.
 
-The controller (``eat-deploy run``) writes, per policy step, the command on ``spi_debug_cmd``
-and then one ``eat_telemetry_t`` carrying the observation it built with the one shared
-builder (``sim_twin.policy_io.build_observation``), the raw action and the q_des it sent, the
-embodiment and the policy name.  This module pairs each policy-mode telemetry message with the
-command sent just before it, feeds the observations *in order* to a fresh copy of the policy
-(``policy.reset([embodiment])`` at the start of every policy episode, so sequence models get
-their history) through the controller's own step (``eat_deploy.control.policy_step.step``:
-action check, ``action_to_q_des``, then ``safety.clamp_q_des`` against the previous command)
-and compares with the logged command's q_des, joint by joint.  The telemetry carries the 45-D
-observation; a policy whose config asks for the command block gets it appended, as the
-controller gave it.
+The controller (``eat-deploy run``) writes, per policy step, the command (on ``eat_run_cmd`` to the
+guard, or with ``--no-guard`` on ``spi_debug_cmd``) and then one ``eat_telemetry_t`` carrying the
+observation it built with the one shared builder (``sim_twin.policy_io.build_observation``), the raw
+action and the q_des it sent, the embodiment and the policy name.  This module pairs each policy-mode
+telemetry message with the command sent just before it, feeds the observations *in order* to a fresh
+copy of the policy (``policy.reset([embodiment])`` at the start of every policy episode, so sequence
+models get their history) through the controller's own step (``eat_deploy.control.policy_step.step``:
+action check, ``action_to_q_des``, then ``safety.clamp_q_des`` against the previous command) and
+compares with the logged command's q_des, joint by joint.  The telemetry carries the 45-D
+observation; a policy whose config asks for the command block gets it appended, as the controller
+gave it.
 
 Differences come from float32 on the wire (~1e-7 rad) unless the policy, the action map or the
 clamp changed, or the policy is not deterministic.
@@ -23,10 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from eat_deploy.replay.reader import Event
-from lcm_types import eat_telemetry_t
+from lcm_types import eat_run_cmd_t, eat_telemetry_t
 from lcm_types.fast import decode_leg_control_command
 
 COMMAND_CHANNEL = "spi_debug_cmd"
+#: where a guarded ``run`` sends its commands (the guard forwards them on spi_debug_cmd)
+RUN_COMMAND_CHANNEL = "eat_run_cmd"
 TELEMETRY_CHANNEL = "eat_telemetry"
 POLICY_MODE = 3
 DEFAULT_TOLERANCE = 1e-4
@@ -40,7 +42,7 @@ class NothingToCompare(Exception):
 class PolicyStep:
     observation: np.ndarray  # (45,) float32
     action: np.ndarray  # (12,) logged raw action
-    command_q_des: np.ndarray  # (12,) q_des of the logged spi_debug_cmd
+    command_q_des: np.ndarray  # (12,) q_des of run's logged command
     previous_q_des: np.ndarray | None  # q_des of the command before it (the clamp's reference)
     embodiment: list[float]
     policy: str
@@ -49,9 +51,24 @@ class PolicyStep:
     timestamp: int
 
 
-def extract_steps(events: list[Event], command_channel: str = COMMAND_CHANNEL,
+def command_channel_of(events: list[Event]) -> str:
+    """``eat_run_cmd`` when ``run`` talked to a guard (its spi_debug_cmd then holds the guard's copies)."""
+    return RUN_COMMAND_CHANNEL if any(e.channel == RUN_COMMAND_CHANNEL for e in events) else COMMAND_CHANNEL
+
+
+def _command_q_des(channel: str, data: bytes) -> np.ndarray:
+    if channel == RUN_COMMAND_CHANNEL:
+        try:
+            return np.asarray(eat_run_cmd_t.decode(data).q_des, dtype=np.float64)
+        except Exception as exc:  # noqa: BLE001 - any decoder failure is a damaged message
+            raise ValueError(str(exc)) from None
+    return decode_leg_control_command(data)["q_des"].astype(np.float64)
+
+
+def extract_steps(events: list[Event], command_channel: str | None = None,
                   telemetry_channel: str = TELEMETRY_CHANNEL) -> tuple[list[PolicyStep], dict]:
     """Policy steps in log order, and counts of what could not be used."""
+    command_channel = command_channel or command_channel_of(events)
     steps: list[PolicyStep] = []
     stats = {"telemetry": 0, "commands": 0, "undecodable": 0, "unpaired_telemetry": 0, "sequence_gaps": 0}
     last_cmd = prev_cmd = None
@@ -61,7 +78,7 @@ def extract_steps(events: list[Event], command_channel: str = COMMAND_CHANNEL,
     for e in events:
         if e.channel == command_channel:
             try:
-                q_des = decode_leg_control_command(e.data)["q_des"].astype(np.float64)
+                q_des = _command_q_des(command_channel, e.data)
             except ValueError:
                 stats["undecodable"] += 1
                 continue
@@ -107,7 +124,8 @@ def check_policy(events: list[Event], policy=None, tolerance: float = DEFAULT_TO
     if not steps:
         raise NothingToCompare(
             f"no policy steps to compare: {stats['telemetry']} telemetry messages on {TELEMETRY_CHANNEL!r} "
-            f"(none in policy mode paired with a command), {stats['commands']} commands on {COMMAND_CHANNEL!r}")
+            f"(none in policy mode paired with a command), {stats['commands']} commands on "
+            f"{command_channel_of(events)!r}")
     names = sorted({s.policy for s in steps})
     if policy is None:
         if len(names) > 1:

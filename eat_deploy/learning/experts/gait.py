@@ -93,6 +93,12 @@ def record_gait(act, embodiment, spec, command=(0.5, 0.0, 0.0), seconds: float =
             "command": [float(v) for v in command], "obs_dim": spec.obs_dim}
 
 
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index pairs of the True stretches of a boolean array."""
+    edges = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+    return list(zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True))
+
+
 def plot_gait(rec: dict, out: Path, title: str) -> list[str]:
     """The gait diagram as a PNG: one row per foot, height over time with the stance shaded; the row labels."""
     import matplotlib
@@ -102,10 +108,12 @@ def plot_gait(rec: dict, out: Path, title: str) -> list[str]:
 
     fig, axes = plt.subplots(4, 1, sharex=True, figsize=(7, 6))
     t, h, c = rec["t"], rec["height"] * 100, rec["contact"]
+    dt = float(t[1] - t[0]) if len(t) > 1 else 0.02
     top = max(float(h.max()) if h.size else 0.0, 1.0) * 1.1
     for i, ax in enumerate(axes):
-        ax.plot(t, h[:, i], lw=1.2, color="tab:blue")
-        ax.fill_between(t, 0, top, where=c[:, i], color="0.8", step="mid", lw=0)
+        for a, b in _runs(c[:, i]):  # each stretch in contact, from half a step before to half a step after
+            ax.axvspan(t[a] - dt / 2, t[b - 1] + dt / 2, color="0.85", lw=0)
+        ax.plot(t, h[:, i], lw=1.2, color="tab:blue", marker=".", ms=3)
         ax.set_ylim(min(float(h[:, i].min()) if h.size else 0.0, 0.0) - 0.2, top)
         ax.set_ylabel(f"{FEET[i]}\ncm")
     axes[-1].set_xlabel("time s (grey: in contact)")

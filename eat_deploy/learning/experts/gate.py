@@ -223,8 +223,11 @@ V2_TRACKING_EPISODES = 2
 V2_STAND_EPISODES = 4
 #: observation noise (legged_gym noise level) of the noisy condition: the training level
 V2_NOISY_OBS_NOISE = 1.0
-#: the screen relaxes every bound by this factor (rates and errors times it, the apex divided by it)
-V2_SCREEN_RELAX = 1.5
+#: the screen's bounds: one fall in its 8 clean episodes, two in its 8 noisy ones; every other bound relaxed by
+#: 10 % (errors and drift times it, the apex divided by it).  Looser bounds ran the full gate (as long as 10 PPO
+#: iterations) at 63 of the 89 screens of a 31-minute stock-shape trial, none of which could pass
+V2_SCREEN_FALLS = (0.125, 0.25)
+V2_SCREEN_RELAX = 1.1
 
 
 def v2_clean_randomization(pushes: bool = True):
@@ -358,9 +361,12 @@ def _group_apex(gait, rows: slice) -> float:
     return float(np.median(apexes)) if apexes else 0.0
 
 
-def v2_failures(m: dict, relax: float = 1.0) -> list[str]:
-    """Why a v2 gate record fails (empty: it passes); ``relax`` > 1 loosens every bound, < 1 tightens it."""
-    t = GATE_V2
+def v2_failures(m: dict, relax: float = 1.0, falls: tuple[float, float] | None = None) -> list[str]:
+    """Why a v2 gate record fails (empty: it passes); ``relax`` > 1 loosens every bound, < 1 tightens it;
+    ``falls`` (clean, noisy) replaces the two fall-rate bounds (not relaxed)."""
+    t = dict(GATE_V2)
+    if falls is not None:
+        t["max_fall_rate_clean"], t["max_fall_rate_noisy"] = (f / relax for f in falls)
     lo, hi = t["stance_fraction_range"]
     why = []
     for key, lim in (("fall_rate_clean", "max_fall_rate_clean"), ("fall_rate_noisy", "max_fall_rate_noisy"),
@@ -408,7 +414,7 @@ def run_gate(task: str, act_fns, shapes, episodes: int, seconds: float, seed: in
 
 def screen_passes(m: dict) -> bool:
     """Whether a screen record is good enough to run the full gate (v1: :func:`screen_ok`)."""
-    return not v2_failures(m, V2_SCREEN_RELAX) if m.get("task") == "v2" else screen_ok(m)
+    return not v2_failures(m, V2_SCREEN_RELAX, V2_SCREEN_FALLS) if m.get("task") == "v2" else screen_ok(m)
 
 
 def gate_passes(m: dict, margin: float = 1.0) -> bool:

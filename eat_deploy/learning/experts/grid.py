@@ -134,7 +134,8 @@ def summary(manifest: dict, out_dir: Path, run_dir: Path, single_dir: Path | Non
     experts = manifest["experts"]
     return {"registry": str(out_dir), "manifest": str(Path(out_dir) / "manifest.json"), "runs": str(run_dir),
             "status": str(Path(run_dir) / "status.json"), "single_out": str(single_dir) if single_dir else None,
-            "grid": manifest.get("grid"), "task": manifest.get("task", "v1"), "experts": len(experts), "passed": sum(bool(r["pass"]) for r in experts),
+            "grid": manifest.get("grid"), "task": manifest.get("task", "v1"), "experts": len(experts),
+            "passed": sum(bool(r["pass"]) for r in experts),
             "failed": [r["name"] for r in experts if not r["pass"]],
             "total_steps": int(manifest.get("total_steps", 0)),
             "registry_wall_s": manifest.get("total_wall_s", 0.0), "wall_s": round(wall_s, 1)}

@@ -18,6 +18,7 @@ import time
 import lcm
 import numpy as np
 import pytest
+from conftest import NETNS_URL
 from sessions import wait_for_twin_state
 
 from eat_deploy.control import safety
@@ -26,12 +27,10 @@ from eat_deploy.exit_codes import ExitCode
 from lcm_types import eat_run_cmd_t, eat_twin_status_t
 from lcm_types.fast import decode_leg_control_command
 
-URL = "udpm://239.255.76.67:7667?ttl=0"
+URL = NETNS_URL
 CLI = [sys.executable, "-m", "eat_deploy.cli"]
-netns = pytest.mark.skipif(
-    os.environ.get("EAT_NETNS") != "1",
-    reason="udpm LCM test: run inside the private network namespace (scripts/netns-run python -m pytest ...)",
-)
+#: every test here starts udpm processes, or (the refusal test) would if the refusal broke: namespace only
+netns = pytest.mark.netns
 
 
 def _env() -> dict:
@@ -112,6 +111,7 @@ def _wait_for(proc: subprocess.Popen, wire: Wire, predicate, timeout: float) -> 
     raise AssertionError(f"condition not reached within {timeout} s (exit {proc.poll()})")
 
 
+@netns
 def test_the_twin_refuses_a_network_url_without_allow_network():
     res = subprocess.run([*CLI, "twin", "--lcm-url", "udpm://239.255.76.67:7667?ttl=1", "--seconds", "0.1"],
                          capture_output=True, text=True, env=_env(), timeout=60)

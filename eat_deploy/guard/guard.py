@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import lcm
 import numpy as np
 
+from calibration.joints import apply_offsets, command_offsets
 from eat_deploy.control import safety
 from eat_deploy.control.soft_stop import SoftStop
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, StateStore
@@ -265,7 +266,7 @@ class Guard:
     def _targets(self, m: eat_run_cmd_t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         q = np.asarray(m.q_des, dtype=np.float64)
         if self.config.joint_offsets is not None:
-            q = q - self.config.joint_offsets
+            q = apply_offsets(q, self.config.joint_offsets)
         return q, np.asarray(m.kp_joint, dtype=np.float64), np.asarray(m.kd_joint, dtype=np.float64)
 
     # --- watching -----------------------------------------------------------------------------------
@@ -410,7 +411,7 @@ class Guard:
         return self.state.leg.q.copy() if self.state.leg is not None else robot.DEFAULT_POSE.copy()
 
     def _send(self, q_true: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> None:
-        q_wire = q_true if self.config.joint_offsets is None else q_true + self.config.joint_offsets
+        q_wire = q_true if self.config.joint_offsets is None else command_offsets(q_true, self.config.joint_offsets)
         data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12,
                                           kp, kd)
         self._sent.append(data)

@@ -189,8 +189,11 @@ def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped(tmp_path):
         assert run.returncode == ExitCode.OK, err
         s = json.loads(out)
         assert s["foreign_commands"] == 0 and s["policy_steps"] >= 95, s
+        # the run's own log holds every eat_run_cmd as sent (this listener may drop a packet on a loaded machine)
+        logged = [eat_run_cmd_t.decode(e.data) for e in lcm.EventLog(str(log), "r") if e.channel == "eat_run_cmd"]
+        assert [m.sequence for m in logged] == list(range(1, len(logged) + 1)) and logged[-1].mode == 5
         sent = wire.of("eat_run_cmd")
-        assert [m.sequence for _, m in sent] == list(range(1, len(sent) + 1)) and sent[-1][1].mode == 5
+        assert len(sent) >= 0.95 * len(logged), (len(sent), len(logged))
         forwarded = {tuple(np.float32(c["q_des"])) for _, c in wire.of("spi_debug_cmd")}
         walking = [m for _, m in sent if m.mode == 3]
         seen = sum(tuple(np.float32(m.q_des)) in forwarded for m in walking)  # the guard forwarded them

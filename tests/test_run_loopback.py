@@ -20,7 +20,7 @@ from pathlib import Path
 import lcm
 import numpy as np
 import pytest
-from sessions import stopped_on_stale_state, wait_for_twin_state
+from sessions import wait_for_twin_state
 
 from lcm_types import eat_telemetry_t
 from lcm_types.fast import decode_leg_control_command
@@ -210,20 +210,22 @@ def _bundled() -> list[str]:
 
 
 def _walk(policy: str, e: str) -> subprocess.CompletedProcess:
-    """A realtime twin of shape ``e`` and a 10 s ``eat-deploy run --json`` of ``policy`` against it."""
-    twin = _twin("--embodiment", e, "--realtime", "--seconds", "40")
+    """A lock-step twin of shape ``e`` and a 10 s ``eat-deploy run --lockstep --json`` of ``policy`` against it.
+
+    Lock-step: the twin advances one policy period per command, so a stall of the loaded 2-core CI machine
+    cannot end the walk on stale state; the real-time path is tested by the guard and latency tests."""
+    run = _cli("run", "--no-guard", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes",
+               "--seconds", "10", "--json", "--lockstep", "--wait-timeout", "20")
+    twin = None
     try:
-        wait_for_twin_state(URL, twin)
-        return subprocess.run(
-            [*CLI, "run", "--no-guard", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes",
-             "--seconds", "10", "--json"],
-            capture_output=True,
-            text=True,
-            env=_env(),
-            timeout=40,
-        )
+        _wait_line(run, "waiting for", timeout=20)
+        twin = _twin("--embodiment", e, "--lockstep", "--seconds", "60")
+        out, err = run.communicate(timeout=120)
     finally:
-        _stop(twin)
+        if twin is not None:
+            _stop(twin)
+        _stop(run)
+    return subprocess.CompletedProcess(run.args, run.returncode, out, err)
 
 
 @pytest.mark.parametrize("shape", WALK_SHAPES, ids=lambda s: ",".join(map(str, s)))
@@ -232,14 +234,9 @@ def test_walking_shapes_travel_forward(shape):
     if policy is None:
         pytest.skip(why)
     run = _walk(policy, ",".join(map(str, shape)))
-    if stopped_on_stale_state(run):  # this test is about walking: one fresh session more
-        run = _walk(policy, ",".join(map(str, shape)))
     assert run.returncode == 0, run.stderr
     s = json.loads(run.stdout)
-    print(
-        f"{policy} on {shape}: {s['distance_m']:.2f} m in {s['seconds']:.1f} s, fell {s['fell']}, "
-        f"state->command p99 {s['state_to_command_p99_ms']} ms"
-    )
+    print(f"{policy} on {shape}: {s['distance_m']:.2f} m in {s['seconds']:.1f} s, fell {s['fell']}")
     assert not s["fell"] and s["safety_events"] == []
     assert s["distance_m"] >= 0.6 * WALK_SPEED * 10, s
 

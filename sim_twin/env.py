@@ -18,8 +18,9 @@ policy tick; the actuation latency is modelled in both by the PD target each sub
 Tasks (:func:`task`): ``"v1"`` (``EnvConfig()``, ``Randomization()``): the legged_gym flat task at
 the fixed forward command, what the bundled experts were trained on.  ``"v2"``
 (:meth:`EnvConfig.v2`, :meth:`Randomization.v2`): native PD, sampled velocity commands in the
-observation (48-D), transfer randomisation (``sim_twin.randomization``) and gait terms (swing
-clearance scaled to the tibia, foot slip, a trot-like contact pattern, stand still on zero).
+observation (layout v2: the command, no linear velocity), transfer randomisation
+(``sim_twin.randomization``) and gait terms (swing clearance scaled to the tibia, foot slip, a
+trot-like contact pattern, stand still on zero).
 
 Contacts are read kinematically (flat ground at z = 0): a foot is in contact when its sphere
 centre is within ``contact_margin`` of the ground, the trunk touches when the lowest corner
@@ -51,10 +52,13 @@ from sim_twin.policy_io import (
     ACT_DIM,
     ACTION_CLIP,
     FORWARD_COMMAND,
-    OBS_DIM,
     action_to_q_des,
     build_observation,
+    layout_dim,
+    privileged_observation,
     projected_gravity,
+    senses_lin_vel,
+    takes_command,
 )
 from sim_twin.randomization import Randomization
 from sim_twin.terrain import FLAT
@@ -89,7 +93,7 @@ REWARD_SCALES_V2 = {
     # squared horizontal speed of the feet in contact [(m/s)^2]
     "feet_slip": -0.4,
     # per touchdown, exp(-((apex / target - 1) / sigma)^2) with target = clearance_ratio x tibia
-    "feet_clearance": 2.0,
+    "feet_clearance": 4.0,
     # diagonal pairs in phase, the pairs in antiphase (1 for a trot), while the command moves
     "trot": 0.5,
     # under the zero command: squared joint speeds [(rad/s)^2], and the base's horizontal speed [m/s]
@@ -99,6 +103,12 @@ REWARD_SCALES_V2 = {
 #: legged_gym noise scales, per observation block (multiplied by the block's obs scale)
 OBS_NOISE = np.concatenate([np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05),
                             np.full(12, 0.01), np.full(12, 1.5 * 0.05), np.zeros(12)]).astype(np.float32)
+
+
+def obs_noise_scales(layout: str) -> np.ndarray:
+    """:data:`OBS_NOISE` for a layout: without the linear-velocity block if it has none, no noise on the command."""
+    noise = OBS_NOISE if senses_lin_vel(layout) else OBS_NOISE[3:]
+    return np.concatenate([noise, np.zeros(3, np.float32)]) if takes_command(layout) else noise
 #: stock base-height target of the appendix run [m]; other shapes shift it by their stand height
 STOCK_BASE_HEIGHT = 0.29
 
@@ -139,7 +149,8 @@ class EnvConfig:
     reset_joint_scale: tuple[float, float] = (0.5, 1.5)
     reset_base_vel: float = 0.5
     obs_noise: float = 1.0  # legged_gym noise_level; 0 for deterministic evaluation
-    observe_command: bool = False
+    #: the policy's observation layout (sim_twin.policy_io.LAYOUTS): v1, v1+command or v2 (no linear velocity)
+    obs_layout: str = "v1"
     contact_margin: float = 0.004  # foot sphere within this of the ground counts as contact [m]
     nthread: int = 2
     #: the policy's base linear velocity: "cheater" (ground truth) or "robot" (the robot's estimator,
@@ -161,10 +172,10 @@ class EnvConfig:
 
     @classmethod
     def v2(cls, **overrides) -> EnvConfig:
-        """Task v2: native PD, sampled velocity commands observed (48-D), legged_gym's tracking sigma and the
+        """Task v2: native PD, sampled velocity commands observed (layout v2, 45-D), legged_gym's tracking sigma and the
         gait terms of :data:`REWARD_SCALES_V2`; ``overrides`` replace any field (e.g. ``episode_s``)."""
-        v2 = dict(native_pd=True, sample_commands=True, observe_command=True, tracking_sigma=0.25,
-                  air_time_target=0.25, reward_scales=dict(REWARD_SCALES_V2))
+        v2 = dict(native_pd=True, sample_commands=True, obs_layout="v2", tracking_sigma=0.25,
+                  clearance_ratio=0.35, air_time_target=0.25, reward_scales=dict(REWARD_SCALES_V2))
         return cls(**{**v2, **overrides})
 
     @property
@@ -270,7 +281,7 @@ class LeggedEnv:
         self.command = np.broadcast_to(
             np.asarray(FORWARD_COMMAND if command is None else command, dtype=np.float64), (n, 3)
         ).copy()
-        self.obs_dim = OBS_DIM + (3 if cfg.observe_command else 0)
+        self.obs_dim = layout_dim(cfg.obs_layout)
         self.max_episode_length = cfg.max_episode_length
         self._build_models()
         # not persistent: one MjData per thread, not per env, keeps the step in cache (see the
@@ -471,13 +482,19 @@ class LeggedEnv:
         return out
 
     def observe(self, s: dict | None = None) -> np.ndarray:
+        layout = self.cfg.obs_layout
         s = self.sensed(s or self.base_state())
-        obs = build_observation(self._estimated_base_lin_vel(s), s["omega_body"], s["gravity"], s["q"], s["qd"],
-                                self.actions, self.command if self.cfg.observe_command else None)
+        obs = build_observation(self._estimated_base_lin_vel(s) if senses_lin_vel(layout) else None, s["omega_body"],
+                                s["gravity"], s["q"], s["qd"], self.actions,
+                                self.command if takes_command(layout) else None)
         if self.cfg.obs_noise > 0:
-            noise = OBS_NOISE if not self.cfg.observe_command else np.concatenate([OBS_NOISE, np.zeros(3)])
+            noise = obs_noise_scales(layout)
             obs = obs + (self.cfg.obs_noise * noise * self.rng.uniform(-1, 1, obs.shape)).astype(np.float32)
         return obs
+
+    def privileged(self) -> np.ndarray:
+        """What a critic sees beyond the actor's observation: the true body-frame linear velocity (N, 3)."""
+        return privileged_observation(self.base_state()["v_body"])
 
     # --- the robot's state estimator (sim_twin.estimator) ---------------------------------------
     def _init_estimator(self) -> None:

@@ -17,9 +17,16 @@ Observation (the EAT paper's state, legged_gym flat scales, robot joint order):
 33-44 previous action (raw)                       12     1.0
 ====  =========================================  =====  =======
 
-The paper's state has no velocity command: policies are trained for a fixed forward
-command (``FORWARD_COMMAND``), a project choice recorded in every dataset and checkpoint.
-An optional command block (vx, vy, yaw rate, scales 2, 2, 0.25) can be appended.
+Layouts, by name (``LAYOUTS``; a checkpoint records its layout's blocks in ``config["obs"]``):
+
+* ``v1``: the table above, 45-D.  The paper's state has no velocity command: these policies (the
+  bundled ones) are trained for a fixed forward command (``FORWARD_COMMAND``).
+* ``v1+command``: v1 with the command block (vx, vy, yaw rate, scales 2, 2, 0.25) appended, 48-D.
+* ``v2``: what the robot can sense, 45-D: v1 without the base linear velocity, with the command block
+  appended.  The robot's estimator, with the SPI controller's fixed contact phase, trusts every foot as
+  a stance foot, so its velocity averages to zero while walking (docs/twin.md); walk-these-ways drops the
+  block on its robot for the same reason.  The v2 experts' critic still sees the true velocity
+  (:func:`privileged_observation`), the actor never does.
 
 Action a (12, raw network output) -> joint targets q_des = default + scale * a, with
 scale 0.25 and the abad joints at half that (rapid-locomotion ``hip_scale_reduction``).
@@ -32,6 +39,7 @@ import numpy as np
 from sim_twin import robot
 
 OBS_VERSION = 1
+#: the v1 blocks: (name, dims, scale)
 OBS_LAYOUT = (
     ("base_lin_vel", 3, 2.0),
     ("base_ang_vel", 3, 0.25),
@@ -43,7 +51,14 @@ OBS_LAYOUT = (
 OBS_DIM = sum(n for _, n, _ in OBS_LAYOUT)
 ACT_DIM = robot.NUM_JOINTS
 COMMAND_SCALE = np.array([2.0, 2.0, 0.25])
-#: the fixed forward command the experts are trained for [m/s, m/s, rad/s] (project choice)
+COMMAND_BLOCK = ("command", 3, COMMAND_SCALE.tolist())
+#: the observation layouts by name (module docstring)
+LAYOUTS = {
+    "v1": OBS_LAYOUT,
+    "v1+command": (*OBS_LAYOUT, COMMAND_BLOCK),
+    "v2": (*OBS_LAYOUT[1:], COMMAND_BLOCK),
+}
+#: the fixed forward command the v1 experts are trained for, and the default command [m/s, m/s, rad/s]
 FORWARD_COMMAND = np.array([0.5, 0.0, 0.0])
 ACTION_SCALE = np.array([0.125, 0.25, 0.25] * robot.NUM_LEGS)
 ACTION_CLIP = 100.0
@@ -51,13 +66,33 @@ OBS_CLIP = 100.0
 _SCALES = np.concatenate([np.full(n, s) for _, n, s in OBS_LAYOUT]).astype(np.float32)
 
 
-def layout_metadata(command: bool = False) -> dict:
+def layout_dim(layout: str) -> int:
+    """Observation dims of a named layout."""
+    return sum(n for _, n, _ in LAYOUTS[layout])
+
+
+def senses_lin_vel(layout: str) -> bool:
+    """True when the layout holds the base linear velocity (v1 ones)."""
+    return LAYOUTS[layout][0][0] == "base_lin_vel"
+
+
+def takes_command(layout: str) -> bool:
+    return LAYOUTS[layout][-1][0] == "command"
+
+
+def layout_named(blocks) -> str | None:
+    """The name of the layout whose blocks ``[[name, dims, scale], ...]`` are, None if none is."""
+    names = [tuple(b[:2]) for b in blocks or []]
+    return next((k for k, v in LAYOUTS.items() if [(n, d) for n, d, _ in v] == names), None)
+
+
+def layout_metadata(layout: str = "v1") -> dict:
     """What a dataset or checkpoint records about its observations."""
     return {
         "obs_version": OBS_VERSION,
-        "obs_layout": [[name, n, s] for name, n, s in OBS_LAYOUT] + ([["command", 3, COMMAND_SCALE.tolist()]]
-                                                                      if command else []),
-        "obs_dim": OBS_DIM + (3 if command else 0),
+        "layout": layout,
+        "obs_layout": [[name, n, s] for name, n, s in LAYOUTS[layout]],
+        "obs_dim": layout_dim(layout),
         "act_dim": ACT_DIM,
         "action_scale": ACTION_SCALE.tolist(),
         "default_pose": robot.DEFAULT_POSE.tolist(),
@@ -75,7 +110,7 @@ def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
 
 
 def build_observation(
-    base_lin_vel: np.ndarray,
+    base_lin_vel: np.ndarray | None,
     base_ang_vel: np.ndarray,
     gravity: np.ndarray,
     q: np.ndarray,
@@ -83,15 +118,22 @@ def build_observation(
     last_action: np.ndarray,
     command: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The policy observation (..., 45) float32, or (..., 48) with a command block."""
-    raw = np.concatenate(
-        [base_lin_vel, base_ang_vel, gravity, np.asarray(q) - robot.DEFAULT_POSE, qd, last_action], axis=-1
-    )
-    obs = raw.astype(np.float32) * _SCALES
+    """The policy observation (..., 45) float32 of v1, (..., 48) with a command block (v1+command), or
+    without ``base_lin_vel`` (None) and with the command, (..., 45) of v2."""
+    raw = np.concatenate([base_ang_vel, gravity, np.asarray(q) - robot.DEFAULT_POSE, qd, last_action], axis=-1)
+    if base_lin_vel is None:
+        obs = raw.astype(np.float32) * _SCALES[3:]
+    else:
+        obs = np.concatenate([base_lin_vel, raw], axis=-1).astype(np.float32) * _SCALES
     if command is not None:
         cmd = np.broadcast_to(np.asarray(command) * COMMAND_SCALE, (*obs.shape[:-1], 3)).astype(np.float32)
         obs = np.concatenate([obs, cmd], axis=-1)
     return np.clip(obs, -OBS_CLIP, OBS_CLIP)
+
+
+def privileged_observation(base_lin_vel: np.ndarray) -> np.ndarray:
+    """What a v2 critic sees beyond the actor's observation: the true body-frame linear velocity, v1-scaled."""
+    return (np.asarray(base_lin_vel) * _SCALES[:3]).astype(np.float32)
 
 
 def action_to_q_des(action: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from eat_deploy.cli import app
 from eat_deploy.control.batched_step import ClampedEnv
-from eat_deploy.control.policy_step import COMMAND_DIM, ObsSpec
+from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.errors import UserError
 from eat_deploy.learning.experts import gate, grid, registry, settings
 from eat_deploy.learning.experts.gait import FEET, GaitRecorder
@@ -33,7 +33,7 @@ def _stand(obs):
 def test_env_feet_are_the_foot_geoms():
     """The foot heights the gate reads (leg kinematics from qpos) are MuJoCo's foot geom positions."""
     cfg, rand = task("v2")
-    env = ClampedEnv([Embodiment.parse("0.3,0.25,0.2")] * 2, ObsSpec(OBS_DIM + COMMAND_DIM), cfg=cfg, rand=rand)
+    env = ClampedEnv([Embodiment.parse("0.3,0.25,0.2")] * 2, ObsSpec("v2"), cfg=cfg, rand=rand)
     for _ in range(20):
         env.step(env.random_actions(0.5))
     feet = env.base_state()["feet"]
@@ -70,10 +70,10 @@ def test_clamped_env_holds_the_commanded_block():
     cfg, rand = task("v2")
     cfg = dataclasses.replace(cfg, episode_s=0.1)
     cmd = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
-    env = ClampedEnv([PAPER_STOCK] * 3, ObsSpec(OBS_DIM + COMMAND_DIM), cfg=cfg, rand=Randomization.off(), command=cmd)
+    env = ClampedEnv([PAPER_STOCK] * 3, ObsSpec("v2"), cfg=cfg, rand=Randomization.off(), command=cmd)
     obs = env.reset()
     for _ in range(12):  # past a time-out and its reset
-        np.testing.assert_allclose(obs[:, OBS_DIM:], cmd * COMMAND_SCALE, atol=1e-6)
+        np.testing.assert_allclose(obs[:, -3:], cmd * COMMAND_SCALE, atol=1e-6)
         obs = env.step(np.zeros((3, 12)))[0]
     assert env.command.tolist() == cmd.tolist()
 
@@ -132,8 +132,8 @@ def test_v2_caps_are_settings_within_the_issues_budget():
     assert settings.max_steps("v1") == (settings.ROOT_MAX_STEPS, settings.CHILD_MAX_STEPS)
 
 
-def test_a_task_v2_expert_is_48d_loads_and_is_checked_by_the_v2_gate(tmp_path):
-    """A tiny v2 root: its config records task v2 and the 48-D layout, it loads, and `experts check` gates it."""
+def test_a_task_v2_expert_takes_layout_v2_loads_and_is_checked_by_the_v2_gate(tmp_path):
+    """A tiny v2 root: its config records task v2 and layout v2, it loads, and `experts check` gates it."""
     reg = tmp_path / "reg"
     man = grid.train_grid([PAPER_STOCK], reg, tmp_path / "runs", workers=1,
                           job_overrides={"root_max_steps": 768, "ppo": {"num_envs": 32}, "gate_episodes": 1,
@@ -141,8 +141,8 @@ def test_a_task_v2_expert_is_48d_loads_and_is_checked_by_the_v2_gate(tmp_path):
     assert man["task"] == "v2" and man["obs_layout"] == registry.OBS_LAYOUTS["v2"]
     path = reg / man["experts"][0]["checkpoint"]
     pol = load_policy(path)
-    assert ObsSpec.of(pol).obs_dim == OBS_DIM + COMMAND_DIM and pol.obs_dim == OBS_DIM + COMMAND_DIM
-    assert pol.config["obs"]["obs_layout"][-1][0] == "command"
+    assert ObsSpec.of(pol) == ObsSpec("v2") and pol.obs_dim == OBS_DIM
+    assert pol.config["obs"]["obs_layout"][-1][0] == "command" and pol.config["obs"]["layout"] == "v2"
     assert registry.expert_task(pol.config) == "v2" and pol.config["training"]["env"]["sample_commands"]
     res = CliRunner().invoke(app, ["experts", "check", "--experts", str(reg), "--episodes", "1", "--threads", "1",
                                    "--json"])

@@ -27,7 +27,14 @@ from eat_deploy.replay.reader import scan_log
 from lcm_types import eat_telemetry_t
 from sim_twin import robot
 from sim_twin.embodiment import PAPER_STOCK, STOCK
-from sim_twin.policy_io import COMMAND_SCALE, FORWARD_COMMAND, OBS_DIM, action_to_q_des, layout_metadata
+from sim_twin.policy_io import (
+    COMMAND_SCALE,
+    FORWARD_COMMAND,
+    OBS_DIM,
+    action_to_q_des,
+    layout_dim,
+    layout_metadata,
+)
 
 #: the command block as the builder's table defines it (vx, vy, yaw rate scaled 2, 2, 0.25)
 BLOCK = (FORWARD_COMMAND * COMMAND_SCALE).astype(np.float32)
@@ -36,12 +43,12 @@ ACTION = np.array([-10.0, 0.0, 10.0] * 4, dtype=np.float32)
 
 
 class Recording:
-    """Action zero; keeps every observation it is given.  A 48-D policy when ``command``."""
+    """Action zero; keeps every observation it is given; takes the observation ``layout``."""
 
     name = "recording"
 
-    def __init__(self, command: bool = True) -> None:
-        self.config = {"kind": "recording", "obs": layout_metadata(command=command)}
+    def __init__(self, layout: str = "v1+command") -> None:
+        self.config = {"kind": "recording", "obs": layout_metadata(layout)}
         self.seen: list[np.ndarray] = []
 
     def reset(self, embodiments) -> None:
@@ -64,7 +71,7 @@ class Constant(Recording):
     name = "constant"
 
     def __init__(self, action=ACTION) -> None:
-        super().__init__(command=False)
+        super().__init__("v1")
         self.action = np.asarray(action, np.float32)
 
     def act(self, obs):
@@ -97,12 +104,16 @@ def run_controller(policy, seconds: float, log=None):
 
 # --- the observation layout: one reader ---------------------------------------------------------------
 def test_obs_spec_reads_the_config_and_refuses_what_the_builder_cannot_make():
-    assert ObsSpec.from_config(None) == ObsSpec.from_config({}) == ObsSpec(OBS_DIM)
+    assert ObsSpec.from_config(None) == ObsSpec.from_config({}) == ObsSpec("v1")
     assert not ObsSpec.from_config({"obs": layout_metadata()}).takes_command
-    spec = ObsSpec.from_config({"obs": layout_metadata(command=True)})
+    spec = ObsSpec.from_config({"obs": layout_metadata("v1+command")})
     assert spec.takes_command and spec.obs_dim == OBS_DIM + 3 and np.array_equal(spec.command, FORWARD_COMMAND)
     assert ObsSpec.from_config({"architecture": {"obs_dim": 48}}).takes_command
+    v2 = ObsSpec.from_config({"obs": layout_metadata("v2")})
+    assert v2 == ObsSpec("v2") and v2.takes_command and not v2.senses_lin_vel and v2.obs_dim == OBS_DIM
     assert ObsSpec.of(StandPolicy()) == ObsSpec() and ObsSpec.of(object()) == ObsSpec()
+    with pytest.raises(PolicyError, match="blocks"):
+        ObsSpec.from_config({"obs": {"obs_layout": [["base_lin_vel", 3, 2.0], ["joint_pos", 12, 1.0]]}})
     with pytest.raises(PolicyError, match="50 observation dims"):
         ObsSpec.from_config({"obs": {"obs_dim": 50}})
     with pytest.raises(PolicyError, match="action_scale"):
@@ -111,7 +122,7 @@ def test_obs_spec_reads_the_config_and_refuses_what_the_builder_cannot_make():
         ObsSpec.from_config({"obs": {**layout_metadata(), "default_pose": [0.0] * 12}})
     base = np.arange(OBS_DIM, dtype=np.float32)
     assert np.array_equal(spec.complete(base), np.concatenate([base, BLOCK]))
-    assert np.array_equal(ObsSpec().complete(base), base)
+    assert np.array_equal(ObsSpec().complete(base), base) and np.array_equal(v2.complete(base), base)
     assert spec.zeros(2).shape == (2, 48)
 
 
@@ -151,34 +162,37 @@ def test_batched_check_agrees_with_the_single_robot_check():
 
 
 # --- the five callers ---------------------------------------------------------------------------------
-def test_a_48d_policy_gets_the_command_block_in_every_caller(tmp_path):
-    log = tmp_path / "run48.lcmlog"
-    ctrl_pol = Recording()
+@pytest.mark.parametrize("layout", ["v1+command", "v2"])
+def test_a_command_policy_gets_its_layout_in_every_caller(tmp_path, layout):
+    """v1+command: 48-D with the command block; v2: 45-D, no linear velocity, the command block last."""
+    log = tmp_path / "run.lcmlog"
+    ctrl_pol = Recording(layout)
     ctrl, policy_tm = run_controller(ctrl_pol, 0.2, log=log)
     assert ctrl.exit_code == ExitCode.OK and len(policy_tm) == 10
     seen = {"controller": ctrl_pol.stepped()}
 
-    replay_pol = Recording()
+    replay_pol = Recording(layout)
     res = check_policy(scan_log(log).events, replay_pol)
     assert res["passed"] and res["commands_compared"] == 10 and res["bad_actions"] == 0
     seen["check-policy"] = replay_pol.stepped()
 
-    trial_pol = Recording()
+    trial_pol = Recording(layout)
     out = run_twin_trial(trial_pol, PAPER_STOCK, TrialSpec(max_seconds=0.2))
     assert out.status == "done", out.reason
     seen["twin trial"] = trial_pol.stepped()
 
-    eval_pol = Recording()
+    eval_pol = Recording(layout)
     rollout(eval_pol, [PAPER_STOCK], 2, noisy=False, seconds=0.1, seed=0, nthread=1)
     seen["batched eval"] = eval_pol.stepped()
 
-    gate_pol = Recording()
+    gate_pol = Recording(layout)
     expert_gate.evaluate([gate_pol.act], [PAPER_STOCK], episodes=2, seconds=0.1, obs_spec=ObsSpec.of(gate_pol))
     seen["expert gate"] = gate_pol.stepped()
 
+    dim = layout_dim(layout)
     for caller, obs in seen.items():
-        assert len(obs) >= 5 and obs.shape[1] == OBS_DIM + 3, caller
-        assert np.array_equal(obs[:, OBS_DIM:], np.broadcast_to(BLOCK, (len(obs), 3))), caller
+        assert len(obs) >= 5 and obs.shape[1] == dim, caller
+        assert np.array_equal(obs[:, dim - 3:], np.broadcast_to(BLOCK, (len(obs), 3))), caller
     # the replay fed the logged observations back: the same numbers the controller's policy saw
     assert np.allclose(seen["check-policy"], seen["controller"], atol=1e-6)
 

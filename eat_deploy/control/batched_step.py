@@ -28,7 +28,7 @@ class ClampedEnv(LeggedEnv):
 
     def __init__(self, embodiments: list[Embodiment], spec: ObsSpec, cfg: EnvConfig = EnvConfig(),
                  rand: Randomization = Randomization(), seed: int = 0, command: np.ndarray | None = None) -> None:
-        cfg = dataclasses.replace(cfg, observe_command=spec.takes_command)
+        cfg = dataclasses.replace(cfg, obs_layout=spec.layout)
         super().__init__(embodiments, cfg=cfg, rand=rand, seed=seed, command=command)
         self.q_des = np.tile(robot.DEFAULT_POSE, (self.num_envs, 1))
         #: policy steps per robot on which the clamp changed a target

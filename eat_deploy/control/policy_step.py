@@ -4,8 +4,8 @@ Every place that runs a policy on a robot, real or simulated, goes through here:
 controller (``eat-deploy run`` / ``demo``), the evolution twin trial (``evolve --twin``),
 ``replay --check-policy``, the expert gate and the batched evaluation (the last two vectorised
 over the batch axis, :mod:`eat_deploy.control.batched_step`).  What a policy takes is read
-from its config by :meth:`ObsSpec.from_config` alone, so a 48-D policy (one trained with the
-velocity command block) gets the command everywhere or nowhere.
+from its config by :meth:`ObsSpec.from_config` alone, so a command-conditioned policy gets its
+command everywhere or nowhere, and a v2 policy never sees a linear velocity anywhere.
 
 The observation builder and the action map are :mod:`sim_twin.policy_io`'s (the training env
 uses them too); the action check and the clamp are the safety layer's
@@ -28,29 +28,43 @@ from sim_twin.policy_io import (
     ACT_DIM,
     ACTION_SCALE,
     FORWARD_COMMAND,
-    OBS_DIM,
+    LAYOUTS,
     action_to_q_des,
     build_observation,
+    layout_dim,
+    layout_named,
     projected_gravity,
+    senses_lin_vel,
+    takes_command,
 )
 
-#: dims of the optional velocity command block (vx, vy, yaw rate)
+#: dims of the velocity command block (vx, vy, yaw rate)
 COMMAND_DIM = 3
+#: the layout of a policy whose config names none, by its observation dims
+_LAYOUT_BY_DIM = {45: "v1", 48: "v1+command"}
 
 
 @dataclass(frozen=True)
 class ObsSpec:
-    """The observation a policy takes: the 45-D state, or 48-D with the forward command appended."""
+    """The observation a policy takes: one of :data:`sim_twin.policy_io.LAYOUTS` (v1, v1+command, v2)."""
 
-    obs_dim: int = OBS_DIM
+    layout: str = "v1"
+
+    @property
+    def obs_dim(self) -> int:
+        return layout_dim(self.layout)
 
     @property
     def takes_command(self) -> bool:
-        return self.obs_dim == OBS_DIM + COMMAND_DIM
+        return takes_command(self.layout)
+
+    @property
+    def senses_lin_vel(self) -> bool:
+        return senses_lin_vel(self.layout)
 
     @property
     def command(self) -> np.ndarray | None:
-        """The command the block carries (the fixed forward command), None without the block."""
+        """The default command the block carries (``FORWARD_COMMAND``), None without the block."""
         return FORWARD_COMMAND if self.takes_command else None
 
     @classmethod
@@ -62,35 +76,46 @@ class ObsSpec:
         """
         cfg = config or {}
         obs = cfg.get("obs") or {}
-        dims = (obs.get("obs_dim"), (cfg.get("architecture") or {}).get("obs_dim"), cfg.get("obs_dim"))
-        dim = next((int(d) for d in dims if d is not None), OBS_DIM)
-        if dim not in (OBS_DIM, OBS_DIM + COMMAND_DIM):
-            raise PolicyError(f"the policy takes {dim} observation dims; the observation builder makes {OBS_DIM} "
-                              f"(or {OBS_DIM + COMMAND_DIM} with the command block)")
+        if obs.get("obs_layout"):
+            layout = layout_named(obs["obs_layout"])
+            if layout is None:
+                raise PolicyError(f"the policy takes observation blocks {[b[0] for b in obs['obs_layout']]}; the "
+                                  f"observation builder makes the layouts {', '.join(LAYOUTS)} only")
+        else:
+            dims = (obs.get("obs_dim"), (cfg.get("architecture") or {}).get("obs_dim"), cfg.get("obs_dim"))
+            dim = next((int(d) for d in dims if d is not None), 45)
+            if dim not in _LAYOUT_BY_DIM:
+                raise PolicyError(f"the policy takes {dim} observation dims; the observation builder makes 45 "
+                                  f"(or 48 with the command block)")
+            layout = _LAYOUT_BY_DIM[dim]
         for key, ours in (("action_scale", ACTION_SCALE), ("default_pose", robot.DEFAULT_POSE)):
             theirs = obs.get(key)
             if theirs is not None and (np.shape(theirs) != ours.shape or not np.allclose(theirs, ours, atol=1e-6)):
                 raise PolicyError(f"the policy was trained with {key} {list(theirs)}; the action map uses "
                                   f"{ours.tolist()}")
-        return cls(dim)
+        return cls(layout)
 
     @classmethod
     def of(cls, policy) -> ObsSpec:
         """The spec of a policy object (its ``config``)."""
         return cls.from_config(getattr(policy, "config", None))
 
-    def observe(self, v_body, omega_body, quat, q, qd, last_action) -> np.ndarray:
-        """The observation (..., obs_dim) float32 from body-frame rates, orientation (w, x, y, z) and joints."""
-        return build_observation(v_body, omega_body, projected_gravity(quat), q, qd, last_action, self.command)
+    def observe(self, v_body, omega_body, quat, q, qd, last_action, command=None) -> np.ndarray:
+        """The observation (..., obs_dim) float32 from body-frame rates, orientation (w, x, y, z) and joints;
+        ``command`` (vx, vy, yaw rate) fills the command block (default :attr:`command`)."""
+        cmd = (self.command if command is None else np.asarray(command, dtype=float)) if self.takes_command else None
+        return build_observation(v_body if self.senses_lin_vel else None, omega_body, projected_gravity(quat), q, qd,
+                                 last_action, cmd)
 
-    def complete(self, base: np.ndarray) -> np.ndarray:
-        """A 45-D observation (as telemetry logs it) with this spec's command block appended, if it has one."""
-        base = np.asarray(base, dtype=np.float32)
-        if self.command is None:
-            return base
-        z3, z12 = np.zeros(3), np.zeros(ACT_DIM)
-        block = build_observation(z3, z3, z3, robot.DEFAULT_POSE, z12, z12, self.command)[OBS_DIM:]
-        return np.concatenate([base, np.broadcast_to(block, (*base.shape[:-1], COMMAND_DIM))], axis=-1)
+    def complete(self, logged: np.ndarray) -> np.ndarray:
+        """The policy's observation from the 45 values telemetry logs: itself, or for v1+command the v1 values with
+        the default command block appended (telemetry has no room for it)."""
+        logged = np.asarray(logged, dtype=np.float32)
+        if logged.shape[-1] == self.obs_dim:
+            return logged
+        z3, z12 = np.zeros(3), np.zeros(12)
+        block = build_observation(z3, z3, z3, robot.DEFAULT_POSE, z12, z12, self.command)[45:]
+        return np.concatenate([logged, np.broadcast_to(block, (*logged.shape[:-1], COMMAND_DIM))], axis=-1)
 
     def zeros(self, batch: int = 1) -> np.ndarray:
         return np.zeros((batch, self.obs_dim), dtype=np.float32)

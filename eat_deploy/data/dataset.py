@@ -128,14 +128,14 @@ def validate(h5, path: Path) -> None:
     missing = [a for a in REQUIRED_ATTRS if a not in h5.attrs]
     if missing:
         raise DatasetError(f"{path}: metadata attributes missing: {', '.join(missing)}")
-    from sim_twin.policy_io import OBS_VERSION, layout_metadata
+    from sim_twin.policy_io import OBS_VERSION, layout_metadata, layout_named
 
     layout = _attr(h5.attrs["obs_layout"])
     if not isinstance(layout, dict) or layout.get("obs_version") != OBS_VERSION:
         raise DatasetError(f"{path}: observation layout version {layout.get('obs_version') if isinstance(layout, dict) else layout!r}"  # noqa: E501
                            f" != {OBS_VERSION} of sim_twin.policy_io")
-    expect = layout_metadata(command=layout.get("obs_dim") != layout_metadata()["obs_dim"])
-    if layout.get("obs_layout") != expect["obs_layout"]:
+    name = layout_named(layout.get("obs_layout"))
+    if name is None or layout.get("obs_layout") != layout_metadata(name)["obs_layout"]:
         raise DatasetError(f"{path}: observation layout differs from sim_twin.policy_io's")
     n = None
     for key, (trail, dtype) in STEP_KEYS.items():

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from eat_deploy.policy.base import PolicyError
 from eat_deploy.policy.gpt_config import GPTConfig
-from sim_twin.policy_io import ACT_DIM, OBS_VERSION, layout_metadata
+from sim_twin.policy_io import ACT_DIM, OBS_VERSION, layout_metadata, layout_named
 
 CONFIG_VERSION = 1
 KINDS = ("eat", "transformer", "eabc")
@@ -80,7 +80,8 @@ def validate_config(path: Path, config: dict) -> None:
     if version != OBS_VERSION:
         raise PolicyError(f"{path}: observation layout version {version!r} != {OBS_VERSION} of sim_twin.policy_io "
                           "(retrain the policy)")
-    if obs.get("obs_layout") != layout_metadata()["obs_layout"]:
+    name = layout_named(obs.get("obs_layout"))
+    if name is None or obs.get("obs_layout") != layout_metadata(name)["obs_layout"]:
         raise PolicyError(f"{path}: observation layout differs from sim_twin.policy_io's")
     arch, norm = config.get("architecture"), config.get("normalization")
     if not isinstance(arch, dict) or not isinstance(norm, dict):

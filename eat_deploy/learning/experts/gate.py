@@ -308,12 +308,11 @@ def evaluate_v2(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float =
     (no pushes, no randomisation): ``tracking_episodes`` per pair of :data:`V2_TRACKING_COMMANDS` and
     ``stand_episodes`` at zero, averaged over ``window_s`` after ``settle_s``: tracking errors, stand drift.
     """
-    from eat_deploy.control.policy_step import COMMAND_DIM, ObsSpec
+    from eat_deploy.control.policy_step import ObsSpec
     from sim_twin.embodiment import Embodiment
     from sim_twin.env import Randomization
-    from sim_twin.policy_io import OBS_DIM
 
-    spec = obs_spec or ObsSpec(OBS_DIM + COMMAND_DIM)
+    spec = obs_spec or ObsSpec("v2")
     shapes = [s if isinstance(s, Embodiment) else Embodiment.from_sequence(s) for s in shapes]
     k = len(shapes)
 

@@ -20,9 +20,9 @@ PACKAGE_DIR = Path(__file__).resolve().parents[2]
 EXPERTS_DIR = PACKAGE_DIR / "policies" / "experts"
 SINGLE_DIR = PACKAGE_DIR / "policies" / "ppo-single"
 MANIFEST_VERSION = 1
-#: the observation layout every expert of a registry takes, per training task (v2: with the command block)
+#: the observation layout every expert of a registry takes, per training task (sim_twin.policy_io.LAYOUTS)
 OBS_LAYOUT = "sim_twin.policy_io v1"
-OBS_LAYOUTS = {"v1": OBS_LAYOUT, "v2": OBS_LAYOUT + " + command"}
+OBS_LAYOUTS = {"v1": OBS_LAYOUT, "v2": "sim_twin.policy_io v2"}
 
 
 def shape_name(shape) -> str:
@@ -97,7 +97,7 @@ def export_checkpoint(run: Path, out: Path, res: dict, settings: dict) -> None:
     layers = checkpoint_layers(torch.load(Path(run) / "ckpt.pt", weights_only=True))
     training = training_record(settings, cfg, rand, steps=res["steps"], wall_s=res["wall_s"],
                                parent=res.get("parent"), task=task)
-    extra = {"training": training, "gate": res["gate"], "obs": layout_metadata(command=cfg.observe_command)}
+    extra = {"training": training, "gate": res["gate"], "obs": layout_metadata(cfg.obs_layout)}
     if res.get("gate") and not res["gate"].get("pass"):
         extra["note"] = "did not pass the gate within max_steps"
     export_actor(out, layers, embodiment=Embodiment.from_sequence(res["shape"]), extra=extra)

@@ -92,7 +92,8 @@ class _Job:
         env.episode_length[:] = rng.integers(0, env.max_episode_length, env.num_envs)
         self.venv = make_vec_env(env)
         torch.manual_seed(self.seed)
-        self.runner = OnPolicyRunner(self.venv, rsl_cfg(self.settings), log_dir=None, device="cpu")
+        self.runner = OnPolicyRunner(self.venv, rsl_cfg(self.settings, self.venv.privileged), log_dir=None,
+                                     device="cpu")
         self.alg = self.runner.alg
         self.steps, self.wall_prev, self.it = 0, 0.0, 0
         self.gate_episodes = int(job.get("gate_episodes", gates.GATE_EPISODES))
@@ -199,7 +200,7 @@ class _Job:
         extra = {"training": training_record(self.settings, self.cfg, self.rand, steps=self.steps,
                                              wall_s=round(wall, 1), parent=parent, seed=self.seed,
                                              task=self.task),
-                 "gate": gate, "obs": layout_metadata(command=self.cfg.observe_command)}
+                 "gate": gate, "obs": layout_metadata(self.cfg.obs_layout)}
         if not self.job.get("no_export"):
             export_actor(Path(self.job["out_dir"]) / self.name, layers, embodiment=self.e, extra=extra)
         return {"name": self.name, "task": self.task, "shape": self.e.to_list(), "steps": self.steps,

@@ -77,12 +77,13 @@ def env_config(task: str = "v1", dt: float = 0.005, decimation: int = 4, reward_
     return cfg, rand
 
 
-def rsl_cfg(settings: dict = PPO_SETTINGS) -> dict:
-    """The train config ``OnPolicyRunner`` / ``PPO.construct_algorithm`` take: PPO, an MLP actor and critic."""
+def rsl_cfg(settings: dict = PPO_SETTINGS, privileged: bool = False) -> dict:
+    """The train config ``OnPolicyRunner`` / ``PPO.construct_algorithm`` take: PPO, an MLP actor and critic;
+    with ``privileged`` the critic also reads the env's ``"privileged"`` group (asymmetric actor-critic)."""
     s = settings
     return {
         "num_steps_per_env": s["num_steps_per_env"],
-        "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
+        "obs_groups": {"actor": ["policy"], "critic": ["policy", "privileged"] if privileged else ["policy"]},
         "multi_gpu": None,
         "check_for_nan": True,
         "algorithm": {"class_name": "PPO", **{k: s[k] for k in _ALGORITHM_KEYS}},

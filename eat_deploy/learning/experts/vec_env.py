@@ -1,7 +1,9 @@
 """rsl-rl's ``VecEnv`` over :class:`sim_twin.env.LeggedEnv`: TensorDict observations, CPU tensors.
 
-Observations are one group, ``{"policy": obs}`` (the 45-D layout of :mod:`sim_twin.policy_io`), read
-by both actor and critic.  Time-outs are flagged apart from falls (``extras["time_outs"]``) so PPO
+Observations are the group ``{"policy": obs}`` (the env's layout of :mod:`sim_twin.policy_io`), read by
+actor and critic, and for a layout without the linear velocity (v2) the group ``"privileged"`` (the true
+body-frame velocity), read by the critic only: the robot cannot sense it, a value function may.
+Time-outs are flagged apart from falls (``extras["time_outs"]``) so PPO
 bootstraps them.  The env's per-step info stays in ``extras["info"]``; the lengths of the episodes
 that ended are also kept in :attr:`LeggedVecEnv.episode_lengths` for the training log, because
 ``OnPolicyRunner.learn`` does not hand the extras back.
@@ -13,6 +15,8 @@ import numpy as np
 import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
+
+from sim_twin.policy_io import senses_lin_vel
 
 
 class LeggedVecEnv(VecEnv):
@@ -26,6 +30,7 @@ class LeggedVecEnv(VecEnv):
         self.device = "cpu"
         self.cfg = inner.cfg.to_dict()
         self.episode_lengths: list[float] = []  #: lengths of the episodes that ended, until cleared
+        self.privileged = not senses_lin_vel(inner.cfg.obs_layout)
         self._obs = inner.observe()
 
     @property
@@ -37,7 +42,10 @@ class LeggedVecEnv(VecEnv):
         self.inner.episode_length[:] = np.asarray(value)
 
     def _td(self, obs: np.ndarray):
-        return TensorDict({"policy": torch.from_numpy(obs)}, batch_size=[self.num_envs])
+        groups = {"policy": torch.from_numpy(obs)}
+        if self.privileged:
+            groups["privileged"] = torch.from_numpy(self.inner.privileged())
+        return TensorDict(groups, batch_size=[self.num_envs])
 
     def get_observations(self):
         return self._td(self._obs)

@@ -2,7 +2,7 @@
 
 One definition per concept, so every command spells an option the same way and gives it the same
 default: ``--threads``, ``--seed``, ``--rt-priority``, ``--json``, ``--lcm-url``, ``--log``,
-``--embodiment`` / ``--morphology``. Command modules import this module, never each other.
+``--embodiment`` / ``--morphology``, ``--command``. Command modules import this module, never each other.
 
 Units in help text are written "(m)", never in square brackets: rich reads those as markup and
 drops them (``tests/test_cli_conventions.py`` renders every ``--help``).
@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from eat_deploy.errors import UserError
 
 #: worker threads for physics and torch: the 2 cores of the reference machine
 DEFAULT_THREADS = 2
@@ -38,5 +40,24 @@ Log = Annotated[Path | None, typer.Option(
     "--log", help="Write every message in and out to this LCM log (lcm-logplayer compatible).")]
 EmbodimentText = Annotated[str | None, typer.Option(
     "--embodiment", help="T,F,H in metres (torso, front tibia, hind tibia).")]
+Command = Annotated[str | None, typer.Option(
+    "--command", help="vx,vy,yaw: the fixed velocity command (m/s, m/s, rad/s) of a command-conditioned policy, "
+    "inside its training range (default 0.5,0,0).")]
 Morphology = Annotated[Path | None, typer.Option(
     "--morphology", help="Morphology record (JSON with an 'embodiment' key, from eat-deploy calibrate morphology).")]
+
+
+def parse_command(text: str | None) -> tuple[float, float, float] | None:
+    """``--command vx,vy,yaw`` as three floats inside the v2 training range, or a one-line UserError."""
+    from eat_deploy.control.steering import check_command
+
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"--command {text}: expected three numbers vx,vy,yaw (m/s, m/s, rad/s)") from None
+    try:
+        return check_command(values)
+    except ValueError as exc:
+        raise UserError(f"--command {text}: {exc}") from None

@@ -51,6 +51,7 @@ from sim_twin.model import TRUNK_GEOM, build_model
 from sim_twin.policy_io import (
     ACT_DIM,
     ACTION_CLIP,
+    COMMAND_RANGES,
     FORWARD_COMMAND,
     action_to_q_des,
     build_observation,
@@ -161,7 +162,7 @@ class EnvConfig:
     native_pd: bool = False
     #: sample (vx, vy, yaw rate) per episode, resampled every command_resample_s (else the fixed command)
     sample_commands: bool = False
-    command_ranges: tuple = ((-0.3, 1.0), (-0.3, 0.3), (-1.0, 1.0))  # [m/s], [m/s], [rad/s]
+    command_ranges: tuple = COMMAND_RANGES  # [m/s], [m/s], [rad/s]
     command_resample_s: float = 10.0  # legged_gym resampling_time
     zero_command_share: float = 0.2  # share of command draws that are exactly zero (stand still)
     #: a command below these (|v_xy| [m/s], |yaw rate| [rad/s]) counts as zero: stand-still terms on, gait terms off

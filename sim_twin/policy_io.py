@@ -60,6 +60,8 @@ LAYOUTS = {
 }
 #: the fixed forward command the v1 experts are trained for, and the default command [m/s, m/s, rad/s]
 FORWARD_COMMAND = np.array([0.5, 0.0, 0.0])
+#: the command ranges the v2 experts are trained over, (lo, hi) per axis: vx, vy [m/s], yaw rate [rad/s]
+COMMAND_RANGES = ((-0.3, 1.0), (-0.3, 0.3), (-1.0, 1.0))
 ACTION_SCALE = np.array([0.125, 0.25, 0.25] * robot.NUM_LEGS)
 ACTION_CLIP = 100.0
 OBS_CLIP = 100.0
@@ -78,6 +80,16 @@ def senses_lin_vel(layout: str) -> bool:
 
 def takes_command(layout: str) -> bool:
     return LAYOUTS[layout][-1][0] == "command"
+
+
+def block_slice(layout: str, name: str) -> slice:
+    """Where block ``name`` sits in an observation of ``layout``."""
+    start = 0
+    for block, n, _ in LAYOUTS[layout]:
+        if block == name:
+            return slice(start, start + n)
+        start += n
+    raise KeyError(f"layout {layout} has no block {name!r}")
 
 
 def layout_named(blocks) -> str | None:

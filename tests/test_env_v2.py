@@ -19,7 +19,7 @@ from sim_twin.env import (
     latency_weights,
     task,
 )
-from sim_twin.policy_io import COMMAND_SCALE, OBS_DIM, action_to_q_des
+from sim_twin.policy_io import COMMAND_SCALE, OBS_DIM, action_to_q_des, block_slice
 from sim_twin.randomization import AMPLITUDES, RANGES
 from sim_twin.twin import JointCommand, Twin
 
@@ -198,9 +198,13 @@ def test_joint_offsets_and_imu_errors_reach_the_observation_only():
     env = _env(r, 4)
     s = env.base_state()
     obs = env.observe(s)
-    np.testing.assert_allclose(obs[:, 9:21], (s["q"] + env.joint_offset - robot.DEFAULT_POSE), atol=1e-6)
-    np.testing.assert_allclose(obs[:, 3:6], (s["omega_body"] + env.gyro_bias) * 0.25, atol=1e-6)
-    tilt = np.degrees(np.arccos(np.clip(np.sum(obs[:, 6:9] * s["gravity"], axis=1), -1, 1)))
+
+    def block(name):
+        return obs[:, block_slice(env.cfg.obs_layout, name)]
+
+    np.testing.assert_allclose(block("joint_pos"), (s["q"] + env.joint_offset - robot.DEFAULT_POSE), atol=1e-6)
+    np.testing.assert_allclose(block("base_ang_vel"), (s["omega_body"] + env.gyro_bias) * 0.25, atol=1e-6)
+    tilt = np.degrees(np.arccos(np.clip(np.sum(block("projected_gravity") * s["gravity"], axis=1), -1, 1)))
     np.testing.assert_allclose(tilt, np.degrees(np.linalg.norm(env.gravity_tilt, axis=1)), atol=1e-3)
     assert np.abs(env.joint_offset).max() > 0.01
     # the rewards see the true state
@@ -219,8 +223,8 @@ def test_commands_are_sampled_in_their_ranges_with_the_zero_share():
         assert x.min() >= lo and x.max() <= hi and x.min() < lo + 0.02 and x.max() > hi - 0.02
     # the observation carries the command block with policy_io's scales; resampled every command_resample_s
     obs = env.observe()
-    assert obs.shape == (4, OBS_DIM + 3)
-    np.testing.assert_allclose(obs[:, OBS_DIM:], env.command * COMMAND_SCALE, rtol=1e-6)
+    assert obs.shape == (4, OBS_DIM) and cfg.obs_layout == "v2"  # layout v2: no linear velocity, the command last
+    np.testing.assert_allclose(obs[:, -3:], env.command * COMMAND_SCALE, rtol=1e-6)
     before = env.command.copy()
     env.step(np.zeros((4, 12)))
     assert np.array_equal(env.command, before)
@@ -256,21 +260,22 @@ def test_tracking_reward_is_maximal_at_the_commanded_velocity():
 def test_clearance_reward_peaks_at_the_apex_target_and_scales_with_the_tibia():
     apex = np.linspace(0.0, 0.15, 301)
     for tibia in (0.2, 0.3):
-        target = 0.25 * tibia
+        target = 0.35 * tibia
         r = clearance_reward(apex, np.full_like(apex, target), 0.5)
         assert apex[np.argmax(r)] == pytest.approx(target) and r.max() == pytest.approx(1.0)
-    # in the env: per foot, target = 0.25 x its tibia; the swing's highest point pays at touchdown
+    # in the env: per foot, target = clearance_ratio (0.35) x its tibia; the swing's highest point pays at touchdown
     env = _env(shapes=Embodiment(0.3, 0.2, 0.3))
-    np.testing.assert_allclose(env.clearance_target[0], [0.05, 0.05, 0.075, 0.075])
+    assert env.cfg.clearance_ratio == 0.35
+    np.testing.assert_allclose(env.clearance_target[0], [0.07, 0.07, 0.105, 0.105])
     s = env.base_state()
-    heights = [0.02, 0.075, 0.04, 0.0]  # the HR foot's swing, then its touchdown
+    heights = [0.02, 0.105, 0.04, 0.0]  # the HR foot's swing, then its touchdown
     for h in heights:
         env.contacts = np.array([[True, True, h == 0.0, True]])
         s["feet"][0, 2, 2] = robot.FOOT_RADIUS + h
         t = env.reward_terms(s)
-    assert t["feet_clearance"][0] == pytest.approx(1.0)  # apex 7.5 cm = 0.25 x 0.3 m
+    assert t["feet_clearance"][0] == pytest.approx(1.0)  # apex 10.5 cm = 0.35 x 0.3 m
     env.command[:] = 0.0
-    env.feet_air_time[0, 2], env.swing_apex[0, 2], env.last_contacts[0, 2] = 0.1, 0.075, False
+    env.feet_air_time[0, 2], env.swing_apex[0, 2], env.last_contacts[0, 2] = 0.1, 0.105, False
     assert env.reward_terms(s)["feet_clearance"][0] == 0.0  # no gait reward under the zero command
 
 
@@ -322,7 +327,7 @@ def test_v2_env_steps_mixed_shapes_and_keeps_its_models():
     env = LeggedEnv(shapes, 6, cfg=EnvConfig.v2(nthread=2), rand=Randomization.v2(), seed=0)
     for _ in range(10):
         obs, rew, *_ = env.step(env.random_actions(0.3))
-    assert obs.shape == (6, OBS_DIM + 3) and np.all(np.isfinite(obs)) and np.all(rew >= 0)
+    assert obs.shape == (6, OBS_DIM) and np.all(np.isfinite(obs)) and np.all(rew >= 0)
     programmed = {"actuator_biasprm", "actuator_forcerange"}  # NativePD's, per tick
     for i, model in enumerate(env.models):
         seen = env.batch.get_model(i)
@@ -333,7 +338,7 @@ def test_v2_env_steps_mixed_shapes_and_keeps_its_models():
     np.testing.assert_allclose(-bias[:, :, 1], env.kp_env * env.strength)
 
 
-def test_a_45d_policy_still_runs_in_the_v2_env():
+def test_a_v1_policy_still_runs_in_the_v2_env():
     from eat_deploy.control.batched_step import ClampedEnv
     from eat_deploy.control.policy_step import ObsSpec
 

@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_SEED, Json, Log, Morphology, Seed
+from eat_deploy.cli_common import DEFAULT_SEED, Command, Json, Log, Morphology, Seed, parse_command
 from eat_deploy.errors import UserError
 from eat_deploy.paths import check_writable
 
@@ -32,6 +32,7 @@ def demo(
     log: Log = None,
     json_out: Json = False,
     quiet: Annotated[bool, typer.Option(help="No live dashboard.")] = False,
+    command: Command = None,
 ) -> None:
     """Twin + controller in one process (memq://, lock-step): stand up, run the policy, report distance."""
     from rich.console import Console
@@ -44,6 +45,7 @@ def demo(
 
     if seconds <= 0:
         raise UserError("--seconds must be positive")
+    fixed = parse_command(command)
     if log is not None:
         check_writable(log, "LCM log")
     console = Console(stderr=True, highlight=False)
@@ -54,7 +56,7 @@ def demo(
     loop, ctrl, server, recorder = build_in_process(
         pol, e, seconds=seconds, terrain=terrain, seed=seed, log=log,
         log_fn=lambda m: console.print(m),  # stderr: the --json object alone is on stdout
-        config_overrides={"allow_extrapolation": allow_extrapolation},
+        config_overrides={"allow_extrapolation": allow_extrapolation, "command": fixed},
     )
     dash = Dashboard(console) if not (quiet or json_out) and console.is_terminal else None
     t0 = time.perf_counter()

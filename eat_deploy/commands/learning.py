@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Json, Seed, Threads
+from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Command, Json, Seed, Threads, parse_command
 from eat_deploy.errors import UserError
 from eat_deploy.paths import check_writable
 
@@ -124,6 +124,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                                              "their trained range (default: what each checkpoint says, clamp)"),
         as_json: Json = False,
         out: Path = typer.Option(None, "--out", help="folder for eval.json and heatmap.png"),
+        command: Command = None,
     ) -> None:
         """Batched rollouts of policies over an embodiment grid: per-cell returns, heatmap, best per cell."""
         from eat_deploy.learning.evaluate import evaluate, write_outputs
@@ -133,7 +134,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         _threads(threads)
         res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
                        nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr),
-                       embodiment_input=embodiment_input)
+                       embodiment_input=embodiment_input, command=parse_command(command))
         if out is not None:
             res["outputs"] = write_outputs(res, out)
         if as_json:

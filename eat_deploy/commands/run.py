@@ -17,12 +17,14 @@ import typer
 from eat_deploy.cli_common import (
     DEFAULT_RT_PRIORITY,
     RECOMMENDED_RT_PRIORITY,
+    Command,
     EmbodimentText,
     Json,
     LcmUrl,
     Log,
     Morphology,
     RtPriority,
+    parse_command,
 )
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
@@ -58,6 +60,10 @@ def run(
         "without it, run refuses to start when no guard answers).")] = False,
     radius: Annotated[float | None, typer.Option(
         help="Geofence: stop (soft stop, exit 5) beyond this distance (m) from where the policy started.")] = None,
+    no_gamepad: Annotated[bool, typer.Option(
+        "--no-gamepad", help="Do not steer a command-conditioned policy from the gamepad: walk at --command "
+        "instead (without it, run refuses to start such a policy when no gamepad stream arrives).")] = False,
+    command: Command = None,
 ) -> None:
     """Run a policy on the Mini Cheetah (or its twin) over LCM: stand up, wait for go, walk, damp.
 
@@ -81,6 +87,10 @@ def run(
 
     if seconds is not None and seconds <= 0:
         raise UserError("--seconds must be positive")
+    fixed = parse_command(command)
+    if fixed is not None and not no_gamepad:
+        raise UserError("--command is the fixed command of a run without the gamepad: add --no-gamepad "
+                        "(with the gamepad, the sticks steer)")
     if radius is not None and radius <= 0:
         raise UserError("--radius must be positive")
     if log is not None:
@@ -104,6 +114,7 @@ def run(
     config = ControllerConfig(
         seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation,
         joint_offsets=offsets if offsets.any() else None, guarded=not no_guard, radius=radius,
+        command=fixed, steer=not no_gamepad,
     )
     if lockstep:
         config.inference_limit_s = None  # simulated time waits for the policy

@@ -43,7 +43,9 @@ from eat_deploy.control.modes import Mode
 from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
-from eat_deploy.control.state import COMMAND, LEG_DATA, StateStore
+from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, StateStore
+from eat_deploy.control.steering import STALE_S as STICKS_STALE_S
+from eat_deploy.control.steering import Steering
 from eat_deploy.control.summary import EventRecord, Stats, run_summary
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
 from eat_deploy.exit_codes import ExitCode
@@ -51,6 +53,7 @@ from eat_deploy.policy.base import PolicyError
 from lcm_types.fast import encode_leg_control_command
 from sim_twin import robot
 from sim_twin.embodiment import Embodiment
+from sim_twin.policy_io import FORWARD_COMMAND
 
 PERIOD_S = 0.02
 #: a step whose command goes out more than half a period late is a deadline miss
@@ -84,6 +87,10 @@ class ControllerConfig:
     radius: float | None = None
     #: with a publisher watch, stay waiting at least this long watching the state's senders [s]
     watch_min_s: float = 0.1
+    #: the fixed (vx, vy, yaw rate) of a command-conditioned policy (``--command``; None: the default 0.5, 0, 0)
+    command: tuple[float, float, float] | None = None
+    #: a command-conditioned policy is steered by the gamepad's sticks (False: ``--no-gamepad``, the fixed command)
+    steer: bool = False
 
 
 class Controller(Endings):
@@ -144,10 +151,18 @@ class Controller(Endings):
         self._q_des = robot.DEFAULT_POSE.copy()
         self._kp, self._kd = safety.stand_gains()  # policy gains from the go on
         self._p0: np.ndarray | None = None
+        #: heading change under the policy [rad], unwrapped step by step (turns are counted, not folded)
+        self.heading_change = 0.0
+        self._yaw_last: float | None = None
         self._distance_final: float | None = None
+        self._displacement_final: float | None = None
         self._last_tick_wall: float | None = None
         self._interrupts = 0
         self.obs_spec = self._read_obs_spec()
+        #: the command a command-conditioned policy sees: the gamepad's sticks, else the fixed command
+        self.steering = Steering() if self.config.steer and self.obs_spec.takes_command else None
+        self.command = np.array(self.config.command if self.config.command is not None else FORWARD_COMMAND,
+                                dtype=float)
         if not self.done:
             self._check_embodiment()
         if not self.done:
@@ -341,6 +356,14 @@ class Controller(Endings):
             else:
                 self.telemetry.send(mode=Mode.WAITING)
             return
+        if self.steering is not None and not self._gamepad_fresh(now):
+            if late:
+                self.refuse(f"no gamepad stream on '{GAMEPAD}' within {self.config.wait_timeout:g} s to steer the "
+                            "policy: start Cheetah's GUI with the gamepad (docs/robot.md), or give --no-gamepad with "
+                            "--command vx,vy,yaw", now)
+            else:
+                self.telemetry.send(mode=Mode.WAITING)
+            return
         if self.watch is not None and self.elapsed(now) < self.config.watch_min_s - 1e-9:
             return self.telemetry.send(mode=Mode.WAITING)  # one state sender heard so far: listen a little longer
         tilt = safety.check_tilt(self.state.estimate.rpy)
@@ -378,7 +401,12 @@ class Controller(Endings):
         if not fence.ok:
             return self.trip(fence, now)
         leg, est = self.state.leg, self.state.estimate
-        obs = self.obs_spec.observe(est.v_body, est.omega_body, est.quat, leg.q, leg.qd, self._last_action)
+        self._track_heading(float(est.rpy[2]))
+        if self.steering is not None:
+            pad = self.state.gamepad
+            self.command = self.steering.update(pad.sticks if pad else None, now, self.config.period)
+        obs = self.obs_spec.observe(est.v_body, est.omega_body, est.quat, leg.q, leg.qd, self._last_action,
+                                    self.command)
         r = policy_step.step(self.policy, obs, self._q_des)
         if r.action is None:  # a crashing policy is a bad action, not a crash without damping
             return self.trip(r.check, now, exit_code=ExitCode.BAD_ACTION)
@@ -478,6 +506,10 @@ class Controller(Endings):
         return t + self.config.stale_timeout
 
     # --- reporting ----------------------------------------------------------------------------------
+    def _gamepad_fresh(self, now: float) -> bool:
+        pad = self.state.gamepad
+        return pad is not None and now - pad.received_at <= STICKS_STALE_S
+
     def _gamepad_edges(self) -> tuple[bool, bool]:
         pad = self.state.gamepad
         if pad is None:
@@ -501,6 +533,19 @@ class Controller(Endings):
                     f"warning: the twin simulates embodiment {tuple(round(v, 3) for v in st.embodiment)}, "
                     f"the policy is told {self.embodiment}"
                 )
+
+    def _track_heading(self, yaw: float) -> None:
+        if self._yaw_last is not None:
+            self.heading_change += float(np.angle(np.exp(1j * (yaw - self._yaw_last))))
+        self._yaw_last = yaw
+
+    def displacement(self) -> float:
+        """Horizontal distance (state_estimator p x, y) from where the policy started [m]; frozen at its end."""
+        if self._displacement_final is not None:
+            return self._displacement_final
+        if self._p0 is None or self.state.estimate is None:
+            return 0.0
+        return float(np.linalg.norm(self.state.estimate.p[:2] - self._p0[:2]))
 
     def distance(self) -> float:
         """Forward travel (state_estimator p x) under the policy; frozen when the policy phase ends."""

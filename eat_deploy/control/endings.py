@@ -71,6 +71,7 @@ class Endings:
         if self._policy_t0 is not None:
             self._policy_t_last = self._policy_t_last if self._policy_t_last is not None else now
             self._distance_final = self.distance()
+            self._displacement_final = self.displacement()
 
     def _stop(
         self, code: ExitCode, reason: str, now: float, event: SafetyEvent = SafetyEvent.NONE, damp_reason: str = ""

@@ -22,6 +22,7 @@ import lcm
 import numpy as np
 
 from calibration.joints import apply_offsets
+from eat_deploy.control.steering import Sticks
 from lcm_types import eat_twin_status_t, gamepad_lcmt
 from lcm_types.fast import decode_leg_control_data, decode_state_estimator
 
@@ -60,6 +61,7 @@ class Gamepad:
     go: bool  # A or Start held
     stop: bool  # B or Back held
     received_at: float
+    sticks: Sticks  # the analog sticks and the stand/walk toggle (eat_deploy.control.steering)
 
 
 @dataclass
@@ -71,9 +73,12 @@ class TwinStatus:
     received_at: float
 
 
-def _decode_gamepad(data: bytes) -> dict:
+def _decode_gamepad(data: bytes, now: float) -> Gamepad:
     m = gamepad_lcmt.decode(data)
-    return {"go": bool(m.a or m.start), "stop": bool(m.b or m.back)}
+    left, right = tuple(float(v) for v in m.leftStickAnalog), tuple(float(v) for v in m.rightStickAnalog)
+    if not np.all(np.isfinite(left + right)):
+        raise ValueError("non-finite stick reading")
+    return Gamepad(bool(m.a or m.start), bool(m.b or m.back), now, Sticks(left, right, bool(m.x), now))
 
 
 class StateStore:
@@ -173,11 +178,11 @@ class StateStore:
         if self._on_message is not None:
             self._on_message(channel, data)
         try:
-            m = _decode_gamepad(data)
+            pad = _decode_gamepad(data, now)
         except Exception:
             return self._bad(channel)
         self.received[channel] += 1
-        self.gamepad = Gamepad(m["go"], m["stop"], now)
+        self.gamepad = pad
 
     def _on_status(self, channel: str, data: bytes) -> None:
         now = self.clock()

@@ -65,6 +65,8 @@ def run_summary(ctrl, clock: str) -> dict:
         "extrapolating": ctrl.extrapolating,
         "distance_m": round(dist, 4),
         "speed_mps": round(dist / secs, 4) if secs > 0 else 0.0,
+        "displacement_m": round(ctrl.displacement(), 4),
+        "heading_change_rad": round(ctrl.heading_change, 4),
         "fell": bool(ctrl.fell),
         "seconds": round(secs, 4),
         "policy_steps": s.policy_steps,
@@ -89,4 +91,7 @@ def run_summary(ctrl, clock: str) -> dict:
         "commands_sent": ctrl.commands_sent,
         "foreign_commands": ctrl.foreign_commands,
         "twin_embodiment_mismatch": ctrl.twin_embodiment_mismatch,
+        "takes_command": ctrl.obs_spec.takes_command,
+        "steering": "gamepad" if ctrl.steering is not None else "fixed" if ctrl.obs_spec.takes_command else None,
+        "command": [round(float(v), 4) for v in ctrl.command] if ctrl.obs_spec.takes_command else None,
     }

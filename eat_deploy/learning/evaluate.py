@@ -36,12 +36,13 @@ def policy_label(spec: str, taken: set[str]) -> str:
 
 
 def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: int, nthread: int,
-            on_step=None) -> dict[str, np.ndarray]:
+            on_step=None, command=None) -> dict[str, np.ndarray]:
     """First-episode return, distance and fall flag of ``agents`` robots per shape: arrays (cells, agents).
 
     Each step is the controller's, batched (``eat_deploy.control.batched_step``): the observation the
     policy's config asks for, the action check (a robot with a bad action is stopped: it counts as
-    fallen), the PD targets clamped into the joint limits.
+    fallen), the PD targets clamped into the joint limits.  ``command`` (vx, vy, yaw rate) is held for every
+    robot (default: the forward command); a policy without the command block walks at its own fixed one.
     """
     from eat_deploy.control.batched_step import ClampedEnv
     from eat_deploy.control.policy_step import ObsSpec, act_batch
@@ -50,7 +51,7 @@ def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: i
     emb = [e for e in shapes for _ in range(agents)]
     rand = Randomization().noisy() if noisy else Randomization()
     cfg = EnvConfig(episode_s=seconds, obs_noise=1.0, nthread=nthread)
-    env = ClampedEnv(emb, ObsSpec.of(policy), cfg=cfg, rand=rand, seed=seed)
+    env = ClampedEnv(emb, ObsSpec.of(policy), cfg=cfg, rand=rand, seed=seed, command=command)
     n, steps = env.num_envs, env.max_episode_length
     obs = env.reset()
     policy.reset(emb)
@@ -80,7 +81,7 @@ def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: i
 
 def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, agents: int = 4, noisy: bool = False,
              seconds: float = 20.0, seed: int = 0, nthread: int = 2, progress: bool = False, log=None,
-             embodiment_input: str | None = None) -> dict:
+             embodiment_input: str | None = None, command=None) -> dict:
     """Evaluate each policy (bundled name or checkpoint path) on every cell of ``grid``.
 
     ``embodiment_input``: ``clamp`` or ``raw`` for every e-conditioned policy instead of what its
@@ -106,7 +107,8 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
             if hasattr(pol, "embodiment_input"):
                 pol.embodiment_input = embodiment_input
     res: dict = {"grid": grid, "shapes": [e.to_list() for e in shapes], "trials": trials, "agents": agents,
-                 "noisy": noisy, "seconds": seconds, "seed": seed, "policies": {}}
+                 "noisy": noisy, "seconds": seconds, "seed": seed, "policies": {},
+                 "command": list(command) if command is not None else None}
     prog = task = None
     if progress:
         from rich.progress import Progress
@@ -122,7 +124,7 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
                 if prog:
                     prog.update(task, description=f"{label} trial {tr + 1}/{trials}")
                 runs.append(rollout(pol, shapes, agents, noisy=noisy, seconds=seconds, seed=seed + tr,
-                                    nthread=nthread))
+                                    nthread=nthread, command=command))
                 if prog:
                     prog.advance(task)
             wall = time.time() - t0

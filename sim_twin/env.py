@@ -98,8 +98,8 @@ REWARD_SCALES_V2 = {
     # diagonal pairs in phase, the pairs in antiphase (1 for a trot), while the command moves
     "trot": 0.5,
     # under the zero command: squared joint speeds [(rad/s)^2], and the base's horizontal speed [m/s]
-    "stand_still": -0.005,
-    "stand_drift": -2.0,
+    "stand_still": -0.01,
+    "stand_drift": -8.0,
 }
 #: legged_gym noise scales, per observation block (multiplied by the block's obs scale)
 OBS_NOISE = np.concatenate([np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05),

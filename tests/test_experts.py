@@ -276,3 +276,35 @@ def test_bench_env_takes_threads():
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
     assert res["nthread"] == 1 and res["num_envs"] == 2 and res["steps_per_s"] > 0
+
+
+
+def test_an_aborted_pool_stops_its_workers_and_sigterm_interrupts_the_grid():
+    """Ctrl-C or SIGTERM in ``experts train`` stops its training workers (none left orphaned, training on):
+    SIGTERM raises KeyboardInterrupt in the grid, and the pool's abort terminates the running jobs."""
+    import os
+    import signal
+    import time
+
+    pool = grid.LocalPool(1, fn=time.sleep)
+    future = pool.submit(60)
+    deadline = time.monotonic() + 30
+
+    def started() -> bool:
+        procs = list(pool.ex._processes.values())
+        return future.running() and bool(procs) and all(w.is_alive() for w in procs)
+
+    while time.monotonic() < deadline and not started():
+        time.sleep(0.05)
+    time.sleep(1.0)  # the job is picked up by the worker (spawned: it imports this package first)
+    workers = list(pool.ex._processes.values())
+    assert started() and not future.done()
+    t0 = time.monotonic()
+    pool.abort()
+    for w in workers:
+        w.join(5)
+    assert not any(w.is_alive() for w in workers) and time.monotonic() - t0 < 5
+    with pytest.raises(KeyboardInterrupt), grid._sigterm_interrupts():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or callable(signal.getsignal(signal.SIGTERM))

@@ -12,6 +12,7 @@ grid: finished experts are kept and running ones continue from their checkpoints
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -40,21 +41,27 @@ def choose_parent(shape, finished: list[dict], exclude: tuple = ()) -> dict | No
 
 
 class LocalPool:
-    """Jobs in spawned worker processes (one single-threaded training each)."""
+    """Jobs in spawned worker processes (one single-threaded training each); ``fn`` runs each job."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, fn=train_one) -> None:
         import concurrent.futures as cf
         import multiprocessing as mp
 
-        self.cf = cf
+        self.cf, self.fn = cf, fn
         self.ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
 
     def submit(self, job):
-        return self.ex.submit(train_one, job)
+        return self.ex.submit(self.fn, job)
 
     def wait(self, futures):
         done, _ = self.cf.wait(futures, return_when=self.cf.FIRST_COMPLETED)
         return [(f, f.result()) for f in done]
+
+    def abort(self) -> None:
+        """Stop the workers now (Ctrl-C, SIGTERM): each keeps its last checkpoint, ``--resume`` continues."""
+        for proc in list(getattr(self.ex, "_processes", {}).values()):
+            proc.terminate()
+        self.ex.shutdown(wait=False, cancel_futures=True)
 
     def close(self) -> None:
         self.ex.shutdown(wait=True)
@@ -77,6 +84,9 @@ class RayPool:
     def wait(self, futures):
         done, _ = self.ray.wait(list(futures), num_returns=1)
         return [(f, self.ray.get(f)) for f in done]
+
+    def abort(self) -> None:
+        pass  # Ray cancels a driver's tasks when the driver exits
 
     def close(self) -> None:
         pass
@@ -118,15 +128,38 @@ def train_grid(shapes, out_dir: Path = EXPERTS_REGISTRY, run_dir: Path = EXPERTS
     pool = RayPool(ray_address) if ray_address else LocalPool(workers)
     root = grid.stock if grid.stock in todo else (todo[0] if todo else None)
     try:
-        if root is not None and not grid.finished:
-            grid.race_root(pool, root, max(1, workers if not ray_address else 2), resume)
-            todo = [s for s in todo if s != root]
-        grid.status("children")
-        grid.children(pool, todo, max(workers, 1), resume, refine_steps, refine_margin)
-        grid.status("done")
-    finally:
-        pool.close()
+        with _sigterm_interrupts():
+            if root is not None and not grid.finished:
+                grid.race_root(pool, root, max(1, workers if not ray_address else 2), resume)
+                todo = [s for s in todo if s != root]
+            grid.status("children")
+            grid.children(pool, todo, max(workers, 1), resume, refine_steps, refine_margin)
+            grid.status("done")
+    except BaseException:
+        pool.abort()  # no orphaned worker keeps training after its grid stopped
+        raise
+    pool.close()
     return manifest
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM ends the grid as Ctrl-C does (its workers stopped), not with orphans left training."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def summary(manifest: dict, out_dir: Path, run_dir: Path, single_dir: Path | None, wall_s: float) -> dict:

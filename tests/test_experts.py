@@ -304,7 +304,8 @@ def test_an_aborted_pool_stops_its_workers_and_sigterm_interrupts_the_grid():
     for w in workers:
         w.join(5)
     assert not any(w.is_alive() for w in workers) and time.monotonic() - t0 < 5
+    before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt), grid._sigterm_interrupts():
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(1)
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or callable(signal.getsignal(signal.SIGTERM))
+    assert signal.getsignal(signal.SIGTERM) is before  # restored after the grid

@@ -12,7 +12,7 @@ stop.  ``--cost`` instead times the estimator: the twin server's real-time facto
 one core) and the training env's throughput (256 envs, 2 threads), each with ground truth and with the
 robot's estimator, measured side by side.
 
-    python scripts/estimator_figures.py [--seconds 10] [--json] [--cost]
+    python scripts/estimator_figures.py [--seconds 10] [--json] [--cost] [--policy P ...]
 """
 
 from __future__ import annotations
@@ -184,12 +184,14 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--cost", action="store_true", help="time the estimator instead")
+    ap.add_argument("--policy", action="append", help="a policy name or checkpoint folder (repeatable; default: "
+                    + ", ".join(POLICIES) + ")")
     args = ap.parse_args()
     if args.cost:
         print(json.dumps(cost()))
         return
     rows = [stand(noise, args.seconds) for noise in (False, True)]
-    rows += [walk(p, kind, noise, args.seconds) for p in POLICIES for kind in ("cheater", "robot")
+    rows += [walk(p, kind, noise, args.seconds) for p in args.policy or POLICIES for kind in ("cheater", "robot")
              for noise in (False, True)]
     if args.json:
         print(json.dumps(rows, indent=1))

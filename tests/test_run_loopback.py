@@ -209,16 +209,16 @@ def _bundled() -> list[str]:
     return bundled_names()
 
 
-def _walk(policy: str, e: str) -> subprocess.CompletedProcess:
-    """A lock-step twin of shape ``e`` and a 10 s ``eat-deploy run --lockstep --json`` of ``policy`` against it.
+def _walk(policy: str, e: str, *extra: str, seconds: str = "10") -> subprocess.CompletedProcess:
+    """A lock-step twin of shape ``e`` and a ``eat-deploy run --lockstep --json`` of ``policy`` against it.
 
     Lock-step: the twin advances one policy period per command, so a stall of the loaded 2-core CI machine
     cannot end the walk on stale state; the real-time path is tested by the guard and latency tests."""
     run = _cli("run", "--no-guard", "--policy", policy, "--embodiment", e, "--lcm-url", URL, "--yes",
-               "--seconds", "10", "--json", "--lockstep", "--wait-timeout", "20")
+               "--seconds", seconds, "--json", "--lockstep", "--wait-timeout", "20", *extra)
     twin = None
     try:
-        _wait_line(run, "waiting for", timeout=20)
+        _wait_line(run, "waiting for", timeout=60)  # a loaded machine takes its time to import
         twin = _twin("--embodiment", e, "--lockstep", "--seconds", "60")
         out, err = run.communicate(timeout=120)
     finally:
@@ -315,3 +315,26 @@ def test_lockstep_over_lcm_matches_in_process(tmp_path):
     assert np.ptp(acts, axis=0).max() > 0.05
     s = json.loads(out)
     assert s["distance_m"] == pytest.approx(ctrl.summary()["distance_m"], abs=1e-4)
+
+
+def test_a_command_policy_needs_the_gamepad_or_a_fixed_command():
+    """Without a gamepad stream on ``interface``, run refuses a command-conditioned policy (exit 3, one line, it
+    never stands up); with ``--no-gamepad --command`` it walks at that command (here: turning on the spot)."""
+    twin = _twin("--embodiment", "0.3,0.2,0.2", "--realtime", "--seconds", "40")
+    try:
+        wait_for_twin_state(URL, twin)
+        refused = subprocess.run([*CLI, "run", "--no-guard", "--policy", "expert-v2-trial", "--embodiment",
+                                  "0.3,0.2,0.2", "--lcm-url", URL, "--yes", "--json", "--seconds", "1",
+                                  "--wait-timeout", "1"], capture_output=True, text=True, env=_env(), timeout=60)
+    finally:
+        _stop(twin)
+    assert refused.returncode == 3, refused.stderr
+    lines = [line for line in refused.stderr.splitlines() if "gamepad" in line]
+    assert len(lines) == 1 and "--no-gamepad" in lines[0], refused.stderr
+    r = json.loads(refused.stdout)
+    assert r["policy_steps"] == 0 and "standing up" not in refused.stderr
+    fixed = _walk("expert-v2-trial", "0.3,0.2,0.2", "--no-gamepad", "--command", "0,0,0.8", seconds="3")
+    assert fixed.returncode == 0, fixed.stderr
+    s = json.loads(fixed.stdout)
+    assert s["steering"] == "fixed" and s["command"] == [0.0, 0.0, 0.8] and not s["fell"]
+    assert s["heading_change_rad"] > 0.5 * 0.8 * s["seconds"], s  # it turns counter-clockwise, as commanded

@@ -8,17 +8,16 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.modes import Mode
 from eat_deploy.control.state import GAMEPAD
 from eat_deploy.control.steering import DEAD_ZONE, RATE_LIMIT
-from eat_deploy.policy.base import bundled_names, load_policy
+from eat_deploy.policy.base import load_policy
 from lcm_types import gamepad_lcmt
 from sim_twin.embodiment import Embodiment
 
-POLICY = "expert-v2"
+POLICY = "expert-v2-trial"
 SHAPE = Embodiment(0.3, 0.2, 0.2)
 YAW_RATE = 0.6  # rad/s, the turn the sticks ask for
 WALK = 0.4  # m/s
@@ -35,7 +34,6 @@ def publish(lc, lx=0.0, ly=0.0, rx=0.0) -> None:
     lc.publish(GAMEPAD, m.encode())
 
 
-@pytest.mark.skipif(POLICY not in bundled_names(), reason=f"no command-conditioned policy '{POLICY}' bundled")
 def test_a_scripted_gamepad_turns_the_twin_90_degrees_and_stops_it():
     loop, ctrl, server, _ = build_in_process(load_policy(POLICY), SHAPE, seconds=None,
                                              config_overrides={"steer": True})

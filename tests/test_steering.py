@@ -76,3 +76,13 @@ def test_command_option_parsing():
                      ("1.2,0,0", "vx 1.2 is outside"), ("0,0,-1.5", "yaw -1.5 is outside")):
         with pytest.raises(UserError, match=why):
             parse_command(bad)
+
+
+def test_a_fixed_command_is_refused_for_a_policy_that_takes_none():
+    from eat_deploy.control.setup import check_command_fits
+    from eat_deploy.policy.base import load_policy
+
+    check_command_fits(load_policy("expert-v2-trial"), (0.0, 0.0, 0.5))  # command-conditioned: fine
+    check_command_fits(load_policy("ppo-single"), None)  # no --command: fine
+    with pytest.raises(UserError, match="takes no velocity command"):
+        check_command_fits(load_policy("ppo-single"), (0.0, 0.0, 0.5))

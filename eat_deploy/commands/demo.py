@@ -40,7 +40,7 @@ def demo(
     from eat_deploy.control.dashboard import Dashboard
     from eat_deploy.control.in_process import build_in_process, twin_summary
     from eat_deploy.control.report import print_summary
-    from eat_deploy.control.setup import resolve_embodiment, resolve_policy
+    from eat_deploy.control.setup import check_command_fits, resolve_embodiment, resolve_policy
     from eat_deploy.control.shutdown import interrupt_to
 
     if seconds <= 0:
@@ -50,6 +50,7 @@ def demo(
         check_writable(log, "LCM log")
     console = Console(stderr=True, highlight=False)
     pol = resolve_policy(policy, allow_stand_fallback=True)
+    check_command_fits(pol, fixed)
     e = resolve_embodiment(embodiment, morphology, pol)
     if pol.name == "stand" and not quiet and not json_out:
         console.print("demo: no walking policy bundled yet; standing only")

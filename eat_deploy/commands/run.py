@@ -77,7 +77,12 @@ def run(
     from eat_deploy.control.guard_link import RUN_COMMAND
     from eat_deploy.control.report import print_summary
     from eat_deploy.control.runners import run_lockstep, run_realtime
-    from eat_deploy.control.setup import resolve_embodiment, resolve_policy, trained_shape_warning
+    from eat_deploy.control.setup import (
+        check_command_fits,
+        resolve_embodiment,
+        resolve_policy,
+        trained_shape_warning,
+    )
     from eat_deploy.control.shutdown import emergency_damping, interrupt_to
     from eat_deploy.control.state import COMMAND
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
@@ -98,6 +103,7 @@ def run(
     check_text(joint_offsets, "joint offsets file")
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one message, one line
     pol = resolve_policy(policy)
+    check_command_fits(pol, fixed)
     e = resolve_embodiment(embodiment, morphology, pol, required=True)
     warning = trained_shape_warning(pol, e)
     if warning:

@@ -110,3 +110,12 @@ def trained_shape_warning(policy, e: Embodiment) -> str | None:
     if max(abs(float(a) - float(b)) for a, b in zip(trained, e.to_list(), strict=True)) > 1e-6:
         return f"warning: policy {policy.name!r} was trained on {tuple(trained)}, the robot is {e}"
     return None
+
+
+def check_command_fits(policy, command) -> None:
+    """A fixed ``--command`` is for a command-conditioned policy only: for any other it would be silently ignored."""
+    from eat_deploy.control.policy_step import ObsSpec
+
+    if command is not None and not ObsSpec.of(policy).takes_command:
+        raise UserError(f"--command: policy {getattr(policy, 'name', 'policy')!r} takes no velocity command (it "
+                        "walks at its fixed 0.5 m/s); leave --command out or pick a command-conditioned policy")

@@ -98,6 +98,11 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
     shapes = parse_grid(grid)
     taken: set[str] = set()
     loaded = [(policy_label(p, taken), load_policy(p, backend="torch")) for p in policies]  # fail fast; batched
+    if command is not None:
+        from eat_deploy.control.setup import check_command_fits
+
+        for _, pol in loaded:
+            check_command_fits(pol, command)
     if embodiment_input is not None:
         from eat_deploy.policy.sequence import EMBODIMENT_INPUTS
 

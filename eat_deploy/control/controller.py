@@ -14,7 +14,9 @@ The sequence (one :class:`Controller`, driven one step at a time by a runner,
 4. **policy**: every 20 ms the one policy step (:mod:`eat_deploy.control.policy_step`:
    observation, policy, action check, PD targets, clamp), sent to the guard on ``eat_run_cmd``
    (:mod:`eat_deploy.control.guard_link`) or, without a guard, on ``spi_debug_cmd``.
-   ``--seconds N`` counts time in this phase only.
+   ``--seconds N`` counts time in this phase only.  A command-conditioned policy sees the gamepad's
+   sticks (:mod:`eat_deploy.control.steering`; no stream while waiting -> refuse) or the fixed
+   ``ControllerConfig.command``.
 5. **stopping** (telemetry mode 4): the soft stop, then damping for ``damping_s``, then **stopped**
    (:mod:`eat_deploy.control.endings`).  Every safety event, the end of ``--seconds``, a gamepad stop
    (B/Back) and Ctrl-C all end here.

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sessions import wait_for_twin_state
 from typer.testing import CliRunner
 
 from sim_twin import robot
@@ -258,32 +257,3 @@ def test_replay_twin_with_the_fitted_file_matches(tmp_path):
 def test_excite_refuses_without_the_stand_confirmation(tmp_path):
     r = cli("calibrate", "excite", "--log", str(tmp_path / "x.lcmlog"), "--lcm-url", "memq://")
     assert r.exit_code != 0 and "--on-stand" in str(r.exception)
-
-
-@pytest.mark.netns
-def test_live_excitation_against_the_twin_over_udpm(netns_url, tmp_path):
-    """`calibrate excite --on-stand` drives a separate twin process and logs commands and response."""
-    import os
-    import signal
-    import subprocess
-    import sys
-
-    from eat_deploy.replay.reader import scan_log
-    from eat_deploy.replay.summary import summarise
-
-    twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--quiet", "--realtime", "--rt-priority",
-                             "10", "--seconds", "30", "--lcm-url", netns_url], start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    log = tmp_path / "excite.lcmlog"
-    try:
-        wait_for_twin_state(netns_url, twin)
-        r = subprocess.run([sys.executable, "-m", "eat_deploy.cli", "calibrate", "excite", "--on-stand", "--log",
-                            str(log), "--lcm-url", netns_url], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 0, r.stderr
-    finally:
-        os.killpg(twin.pid, signal.SIGINT)
-        twin.wait(10)
-    s = summarise(scan_log(log))
-    assert not s["damaged"]
-    assert s["channels"]["spi_debug_cmd"]["count"] >= 170  # the excitation plus the closing damping
-    assert s["channels"]["leg_control_data"]["count"] > 1000

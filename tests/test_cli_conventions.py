@@ -12,7 +12,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import typer
 from typer.testing import CliRunner
@@ -278,22 +277,14 @@ def test_a_journal_that_is_not_utf8_is_named(monkeypatch, capsys, tmp_path):
         assert one_line(err).startswith(f"error: {journal}: line 1 is not a JSON event")
 
 
-def test_calibrate_excite_on_lcm_json_and_damping_at_the_command_rate(tmp_path):
-    """memq:// (nothing leaves the process): the commands at their times, then 0.5 s of damping at 50 Hz."""
-    from calibration.twin_id import excitation
-    from eat_deploy.control.excite import DAMPING_S, PERIOD_S
+def test_calibrate_excite_on_lcm_without_state_refuses_in_one_line_and_sends_nothing(tmp_path):
+    """memq:// (nothing leaves the process), no robot: run's fresh-state wait, then a refusal (exit 3)."""
     from eat_deploy.replay.reader import scan_log
-    from lcm_types.fast import decode_leg_control_command
 
     log = tmp_path / "excite.lcmlog"
-    res = _cli("calibrate", "excite", "--on-stand", "--lcm-url", "memq://", "--log", log, "--json")
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout)
-    sent = [e for e in scan_log(log).events if e.channel == "spi_debug_cmd"]
-    n_damping = round(DAMPING_S / PERIOD_S)
-    assert out["simulated"] is False and out["lcm_url"] == "memq://" and out["log"] == str(log)
-    assert out["commands"] == len(excitation(0)) and len(sent) == out["commands"] + n_damping == out["events"]
-    damping = [decode_leg_control_command(e.data) for e in sent[-n_damping:]]
-    assert all(not np.any(c["kp_joint"]) and np.all(c["kd_joint"] > 0) for c in damping)  # damping only
-    span_s = (sent[-1].timestamp - sent[-n_damping].timestamp) / 1e6
-    assert span_s == pytest.approx(DAMPING_S - PERIOD_S, abs=0.1)
+    res = _cli("calibrate", "excite", "--on-stand", "--lcm-url", "memq://", "--log", log, "--wait-timeout", "0.2",
+               "--json")
+    assert res.returncode == ExitCode.REFUSED and res.stdout == ""
+    assert one_line(res.stderr) == "error: refusing to start: no fresh state within 0.2 s: no state received; " \
+                                   "nothing was sent"
+    assert [e for e in scan_log(log).events if e.channel == "spi_debug_cmd"] == []

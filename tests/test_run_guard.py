@@ -8,98 +8,39 @@ The udpm tests need the private network namespace (``scripts/netns-run``)::
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
-import threading
 import time
 
 import lcm
 import numpy as np
 import pytest
 from conftest import NETNS_URL
-from sessions import wait_for_twin_state
 
 from eat_deploy.control import safety
 from eat_deploy.control.soft_stop import CROUCH_POSE
 from eat_deploy.exit_codes import ExitCode
-from lcm_types import eat_run_cmd_t, eat_twin_status_t
-from lcm_types.fast import decode_leg_control_command
+from eat_deploy.faults import stack
+from eat_deploy.faults.wire import Wire
+from lcm_types import eat_run_cmd_t
 
 URL = NETNS_URL
-CLI = [sys.executable, "-m", "eat_deploy.cli"]
+CLI = stack.CLI
 #: every test here starts udpm processes, or (the refusal test) would if the refusal broke: namespace only
 netns = pytest.mark.netns
-
-
-def _env() -> dict:
-    env = dict(os.environ, TERM="dumb", PYTHONUNBUFFERED="1")
-    env.pop("LCM_DEFAULT_URL", None)
-    return env
-
-
-def _cli(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+_env, _cli, _stop = stack.child_env, stack.start_cli, stack.stop
 
 
 def _twin(*args: str) -> subprocess.Popen:
-    return _cli("twin", "--lcm-url", URL, "--quiet", "--rt-priority", "10", "--embodiment", "0.3,0.2,0.2",
-                "--seconds", "60", *args)
+    return stack.start_twin(URL, "--seconds", "60", *args)
 
 
 def _guard(*args: str) -> subprocess.Popen:
-    return _cli("guard", "--lcm-url", URL, "--no-gamepad", "--json", "--rt-priority", "10", *args)
+    return stack.start_guard(URL, *args)
 
 
 def _run(*args: str) -> subprocess.Popen:
-    return _cli("run", "--lcm-url", URL, "--policy", _policy(), "--embodiment", "0.3,0.2,0.2", "--yes", "--json",
-                "--rt-priority", "20", *args)
-
-
-def _policy() -> str:
-    from eat_deploy.policy.base import bundled_names
-
-    return next((n for n in ("eat", "ppo-single") if n in bundled_names()), "stand")
-
-
-def _stop(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[str, str]:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    return proc.communicate(timeout=10)
-
-
-class Wire:
-    """An independent listener: (arrival time, channel, decoded) of the commands and the twin's ground truth."""
-
-    def __init__(self) -> None:
-        self.lc = lcm.LCM(URL)
-        self.events: list[tuple[float, str, object]] = []
-        for ch in ("spi_debug_cmd", "eat_run_cmd", "eat_twin_status"):
-            self.lc.subscribe(ch, self._on)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _on(self, channel: str, data: bytes) -> None:
-        if channel == "spi_debug_cmd":
-            m = decode_leg_control_command(data)
-        elif channel == "eat_run_cmd":
-            m = eat_run_cmd_t.decode(data)
-        else:
-            m = eat_twin_status_t.decode(data)
-        self.events.append((time.monotonic(), channel, m))
-
-    def _loop(self) -> None:
-        while not self._stop.is_set():
-            self.lc.handle_timeout(20)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2)
-
-    def of(self, channel: str) -> list[tuple[float, object]]:
-        return [(t, m) for t, c, m in self.events if c == channel]
+    return stack.start_run(URL, stack.default_policy(), *args)
 
 
 def _wait_for(proc: subprocess.Popen, wire: Wire, predicate, timeout: float) -> None:
@@ -124,7 +65,7 @@ def test_the_twin_refuses_a_network_url_without_allow_network():
 def test_run_without_a_guard_refuses_in_one_line_and_sends_nothing():
     twin = _twin("--json")
     try:
-        wait_for_twin_state(URL, twin)
+        stack.wait_for_state(URL, twin)
         run = _run("--seconds", "1", "--wait-timeout", "1")
         out, err = run.communicate(timeout=60)
     finally:
@@ -141,7 +82,7 @@ def test_run_refuses_when_two_twins_publish_the_state():
     twins = [_twin(), _twin()]
     try:
         for t in twins:
-            wait_for_twin_state(URL, t)
+            stack.wait_for_state(URL, t)
         run = _run("--no-guard", "--seconds", "1", "--wait-timeout", "3")
         out, err = run.communicate(timeout=60)
     finally:
@@ -154,9 +95,9 @@ def test_run_refuses_when_two_twins_publish_the_state():
 
 @netns
 def test_run_without_guard_ends_in_the_soft_stop():
-    twin, wire = _twin(), Wire()
+    twin, wire = _twin(), Wire(URL)
     try:
-        wait_for_twin_state(URL, twin)
+        stack.wait_for_state(URL, twin)
         run = _run("--no-guard", "--seconds", "1")
         out, err = run.communicate(timeout=60)
     finally:
@@ -178,10 +119,10 @@ def test_run_without_guard_ends_in_the_soft_stop():
 @netns
 def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped(tmp_path):
     log = tmp_path / "guarded.lcm"
-    twin, wire = _twin(), Wire()
+    twin, wire = _twin(), Wire(URL)
     guard = run = None
     try:
-        wait_for_twin_state(URL, twin)
+        stack.wait_for_state(URL, twin)
         guard = _guard()
         # first: a clean walk through the guard
         run = _run("--seconds", "2", "--wait-timeout", "10", "--log", str(log))

@@ -15,7 +15,16 @@ from typing import Annotated
 import typer
 
 from calibration import WORK_DIR
-from eat_deploy.cli_common import DEFAULT_SEED, EmbodimentText, Json, LcmUrl, Morphology, Seed
+from eat_deploy.cli_common import (
+    DEFAULT_RT_PRIORITY,
+    DEFAULT_SEED,
+    EmbodimentText,
+    Json,
+    LcmUrl,
+    Morphology,
+    RtPriority,
+    Seed,
+)
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.paths import check_text, check_writable
@@ -244,16 +253,31 @@ def excite(
     lcm_url: LcmUrl = None,
     on_stand: Annotated[bool, typer.Option("--on-stand", help="Confirm the robot hangs on its stand, feet clear "
                                            "(needed on LCM).")] = False,
+    joint_offsets: Annotated[Path | None, typer.Option(
+        help="Joint zero offsets from `eat-deploy calibrate joints`, as run uses them (default: "
+        "runs/calibrate/joint_offsets.json in the working directory, else the bundled "
+        "calibration/data/joint_offsets.json, else none).")] = None,
+    wait_timeout: Annotated[float, typer.Option(
+        help="Refuse to start if no fresh state arrives within this many seconds.")] = 5.0,
+    rt_priority: RtPriority = DEFAULT_RT_PRIORITY,
     seed: Seed = DEFAULT_SEED,
     json_out: Json = False,
 ) -> None:
-    """Send the identification excitation (3.25 s of random steps, free swing, damping) and log the response."""
+    """Send the identification excitation (3.25 s of random steps, free swing, damping) and log the response.
+
+    On LCM it goes through run's safety layer (docs/calibration.md, "Twin identification"): exit 3 when
+    refused (nothing sent), 4 (stale state) or 5 (tilt) on a trip, after damping, 130 on Ctrl-C or SIGTERM,
+    after the soft stop.
+    """
     from calibration.twin_id import excitation, simulate_log
 
     check_writable(log, "LCM log")
     check_text(twin_params, "twin parameter file")
+    check_text(joint_offsets, "joint offsets file")
     if base not in ("fixed", "free"):
         raise UserError("--base must be fixed or free")
+    if wait_timeout <= 0:
+        raise UserError("--wait-timeout must be positive")
     console = _console()
     cmds = excitation(seed)
     if simulate:
@@ -271,17 +295,36 @@ def excite(
         if not on_stand:
             raise UserError("the excitation swings the legs hard and lets them drop: hang the robot on its stand "
                             "with the feet clear of the ground, then pass --on-stand")
+        from calibration.joints import OffsetError, describe, load_offsets
         from eat_deploy.control.excite import excite_live
         from eat_deploy.lcm_url import open_lcm
+        from eat_deploy.realtime import refused_priority_line, set_realtime_priority
+        from sim_twin.lcm_net import PublisherWatch
 
+        try:
+            offsets = load_offsets(joint_offsets)
+        except OffsetError as exc:
+            raise UserError(f"refusing to start: {exc}", ExitCode.REFUSED) from None
+        problem = set_realtime_priority(rt_priority)  # asked for and refused: stop before anything is opened
+        if problem:
+            raise UserError(f"{refused_priority_line(problem)}; or --rt-priority 0 for normal scheduling")
         lc, url = open_lcm(lcm_url)
+        say = None if json_out else (lambda m: console.print(m, soft_wrap=True, markup=False))
         if not json_out:
-            console.print(f"excitation on {url or 'the default LCM URL'}: {cmds[-1][0] + 0.02:.2f} s")
-        res = {"simulated": False, "lcm_url": url, "seed": seed, **excite_live(cmds, log, lc)}
+            console.print(f"excitation on {url or 'the default LCM URL'}: {cmds[-1][0] + 0.02:.2f} s; "
+                          + describe(offsets))
+        res = excite_live(cmds, log, lc, joint_offsets=offsets if offsets.any() else None,
+                          watch=PublisherWatch.open(url), wait_timeout=wait_timeout, say=say)
+        res = {"simulated": False, "lcm_url": url, "seed": seed, **res}
+        if res["exit_code"] == ExitCode.REFUSED:
+            raise UserError(f"refusing to start: {res['stop_reason']}; nothing was sent", ExitCode.REFUSED)
         if not json_out:
-            console.print(f"done; log {log}")
+            console.print(("done" if res["exit_code"] == ExitCode.OK else f"stopped: {res['stop_reason']}")
+                          + f" ({res['commands']} of {len(cmds)} excitation commands sent); log {log}",
+                          soft_wrap=True, markup=False)
     if json_out:
         print(json.dumps(res), flush=True)
+    raise typer.Exit(res.get("exit_code", ExitCode.OK))
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -14,9 +14,10 @@ from contextlib import contextmanager
 
 @contextmanager
 def interrupt_to(ctrl):
-    """Ctrl-C / SIGTERM -> ``ctrl.interrupt()`` while inside; the previous handlers come back after."""
+    """Ctrl-C / SIGTERM / SIGHUP (the terminal closed) -> ``ctrl.interrupt()`` while inside; the previous handlers
+    come back after."""
     handler = lambda signum, frame: ctrl.interrupt()  # noqa: E731
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:

@@ -23,8 +23,11 @@ is very sensitive to where in the gait cycle the edge comes (docs/evolution.md).
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
+import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -153,16 +156,110 @@ def hardware_run_command(morphology: Path, log: Path, controller: str | None, se
     return cmd
 
 
-def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
-    """Run ``eat-deploy run`` attached to this terminal; (exit code, its JSON summary or None)."""
-    import json
+#: after Ctrl-C, how long ``run`` may take for its own soft stop and damping (about 3 s) before SIGTERM [s]
+RUN_STOP_TIMEOUT_S = 15.0
+#: after that SIGTERM (``run`` damps at once), how long before SIGKILL, the last resort [s]
+RUN_KILL_TIMEOUT_S = 5.0
+_POLL_S = 0.05
 
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
+
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM while ``eat-deploy run`` ran; ``run`` has stopped (exit code, its JSON summary or None)."""
+
+    def __init__(self, exit_code: int | None, summary: dict | None) -> None:
+        super().__init__(f"eat-deploy run interrupted (exit {exit_code})")
+        self.exit_code = exit_code
+        self.summary = summary
+
+
+def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
+    """Run ``eat-deploy run`` attached to this terminal; (exit code, its JSON summary or None).
+
+    ``run`` gets a process group of its own, the terminal's foreground group while it runs (when this
+    process has the terminal), so a Ctrl-C on the terminal reaches ``run`` alone, once: it soft-stops,
+    damps and exits 130.  A SIGINT or SIGTERM sent to this process is forwarded to ``run`` as one SIGINT
+    each (a second one: ``run`` damps at once).  Either way this waits for ``run``'s own stop: after
+    ``RUN_STOP_TIMEOUT_S`` a SIGTERM, after ``RUN_KILL_TIMEOUT_S`` more a SIGKILL.  Then, if interrupted
+    (or ``run`` exited 130), :class:`RunInterrupted`: a KeyboardInterrupt the caller saves its state on.
+    (``subprocess.run`` would SIGKILL ``run`` on KeyboardInterrupt: the robot would keep its last command.)
+    """
+    import json
+    import signal
+
+    from eat_deploy.exit_codes import ExitCode
+
+    proc: list[subprocess.Popen] = []
+    signals: list[float] = []
+
+    def forward(signum, frame) -> None:
+        signals.append(time.monotonic())
+        if proc and proc[0].poll() is None:
+            proc[0].send_signal(signal.SIGINT)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        proc.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, process_group=0))
+        if signals:  # before run existed
+            proc[0].send_signal(signal.SIGINT)
+        with _terminal_to(proc[0].pid):
+            out = _wait_for_run(proc[0], signals)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
     summary = None
-    for line in reversed(proc.stdout.strip().splitlines()):
+    for line in reversed(out.strip().splitlines()):
         try:
             summary = json.loads(line)
             break
         except json.JSONDecodeError:
             continue
-    return proc.returncode, summary if isinstance(summary, dict) else None
+    summary = summary if isinstance(summary, dict) else None
+    if signals or proc[0].returncode == ExitCode.INTERRUPTED:
+        raise RunInterrupted(proc[0].returncode, summary)
+    return proc[0].returncode, summary
+
+
+def _wait_for_run(proc: subprocess.Popen, signals: list[float]) -> str:
+    """``run``'s stdout once it has exited; after a forwarded signal, SIGTERM then SIGKILL if it hangs."""
+    import signal
+
+    escalation = [(RUN_STOP_TIMEOUT_S, signal.SIGTERM), (RUN_STOP_TIMEOUT_S + RUN_KILL_TIMEOUT_S, signal.SIGKILL)]
+    while True:
+        try:
+            return proc.communicate(timeout=_POLL_S)[0] or ""  # retried: nothing read so far is lost
+        except subprocess.TimeoutExpired:
+            pass
+        if signals and escalation and time.monotonic() - signals[0] >= escalation[0][0]:
+            proc.send_signal(escalation.pop(0)[1])
+
+
+@contextmanager
+def _terminal_to(pgid: int):
+    """While inside, the terminal's foreground process group is ``pgid`` (if this process has the terminal)."""
+    import signal
+
+    fd = next((f for f in (0, 1, 2) if _in_foreground(f)), None)
+    try:
+        if fd is not None:
+            os.tcsetpgrp(fd, pgid)
+    except OSError:  # run has already exited (its group is gone)
+        fd = None
+    if fd is None:
+        yield
+        return
+    try:
+        yield
+    finally:  # taking the terminal back from the background: SIGTTOU must not stop this process
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTTOU})
+        try:
+            os.tcsetpgrp(fd, os.getpgrp())
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _in_foreground(fd: int) -> bool:
+    """``fd`` is a terminal whose foreground process group is this process's."""
+    try:
+        return os.isatty(fd) and os.tcgetpgrp(fd) == os.getpgrp()
+    except OSError:  # not our controlling terminal
+        return False

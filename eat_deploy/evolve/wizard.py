@@ -4,6 +4,11 @@ Per generation: the build sheet, the operator's confirmation (optionally with me
 or the parts actually fitted), the trial (twin: simulated here; hardware: optionally starting
 ``eat-deploy run``, then the operator types the result), then the table, the best so far and
 the convergence plot.  ``auto`` (twin only) takes every suggestion without asking.
+
+Ctrl-C (or SIGTERM) while ``eat-deploy run`` runs reaches ``run``, which soft-stops and exits 130
+(:func:`eat_deploy.evolve.trial.launch_hardware_run`); the wizard then notes the interruption in the
+journal (the build stays open: a resume returns to it) and exits 130.  Everything else is already in
+the journal, written before each step.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from calibration.parts import CatalogueError
 from eat_deploy.evolve import inputs, report
 from eat_deploy.evolve.optimizer import Build
 from eat_deploy.evolve.session import Session
-from eat_deploy.evolve.trial import TrialOutcome
+from eat_deploy.evolve.trial import RunInterrupted, TrialOutcome
 from sim_twin.embodiment import EmbodimentError
 
 TwinRunner = Callable[[Build], TrialOutcome]
@@ -93,6 +98,9 @@ class Wizard:
         except Quit:
             self.c.print(f"quit: everything so far is saved in {s.dir}; run the same command to resume")
             return "quit"
+        except KeyboardInterrupt:  # Ctrl-C: the journal holds everything; the command exits 130
+            self.c.print(f"interrupted: everything so far is saved in {s.dir}; run the same command to resume")
+            raise
         return self.finish()
 
     def finish(self) -> str:
@@ -190,7 +198,13 @@ class Wizard:
                              "Cheetah's GUI or the gamepad on the laptop (docs/robot.md, section 9); run refuses "
                              "to start without the guard")
                 if self.ask_valid("start eat-deploy run for this build now? [y/n] > ", inputs.parse_yes_no):
-                    run_info = self.hardware_launcher(s, build, index)
+                    try:
+                        run_info = self.hardware_launcher(s, build, index)
+                    except RunInterrupted as exc:  # run did its soft stop and exited; the build stays open
+                        s.note_rerun(f"eat-deploy run interrupted (Ctrl-C, exit {exc.exit_code}): trial {index} "
+                                     "has no result yet, it runs again on resume")
+                        self.c.print(f"eat-deploy run: interrupted, exit {exc.exit_code} after its soft stop")
+                        raise
                     if run_info is not None:
                         self.c.print(f"eat-deploy run: exit {run_info.get('exit_code')}, odometry distance "
                                      f"{run_info.get('distance_m')} m, fell {run_info.get('fell')} (type the "

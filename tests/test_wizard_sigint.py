@@ -1,0 +1,201 @@
+"""Ctrl-C in the evolution wizard while it runs ``eat-deploy run``: run's own soft stop, then the wizard saves, 130.
+
+The real wizard (``eat-deploy evolve --hardware --launch-run``) against a realtime twin over udpm; the only
+change is that the run command it builds also gets ``--no-guard --yes`` and the namespace's URL (a twin,
+no guard, no operator at a keyboard).  Namespace only::
+
+    scripts/netns-run python -m pytest -q tests/test_wizard_sigint.py
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import signal
+import subprocess
+import sys
+import termios
+import threading
+import time
+
+import lcm
+import pytest
+from conftest import NETNS_URL
+from sessions import wait_for_twin_state
+from wire import Wire
+
+from eat_deploy.control import safety
+from eat_deploy.evolve.journal import JOURNAL_NAME, read_events
+from eat_deploy.evolve.session import Session
+from eat_deploy.exit_codes import ExitCode
+from eat_deploy.replay.reader import scan_log
+from lcm_types import eat_twin_control_t
+from lcm_types.fast import decode_leg_control_command
+from sim_twin.server import TwinControl
+
+URL = NETNS_URL
+pytestmark = pytest.mark.netns
+#: the wizard's CLI, with extra arguments for the run command it builds (before ``--``)
+DRIVER = ("import sys\n"
+          "from eat_deploy.evolve import trial\n"
+          "cut = sys.argv.index('--')\n"
+          "extra, sys.argv = sys.argv[1:cut], ['eat-deploy', *sys.argv[cut + 1:]]\n"
+          "built = trial.hardware_run_command\n"
+          "trial.hardware_run_command = lambda *a, **k: built(*a, **k) + extra\n"
+          "from eat_deploy.cli import main\n"
+          "main()\n")
+RUN_ARGS = ["--no-guard", "--yes", "--lcm-url", URL, "--allow-extrapolation", "--rt-priority", "20"]
+
+
+def _env() -> dict:
+    env = dict(os.environ, TERM="dumb", PYTHONUNBUFFERED="1", COLUMNS="300")
+    env.pop("LCM_DEFAULT_URL", None)
+    return env
+
+
+def _policy() -> str:
+    from eat_deploy.policy.base import bundled_names
+
+    return next((n for n in ("eat", "ppo-single") if n in bundled_names()), "stand")
+
+
+def _wizard_args(session) -> list[str]:
+    return [sys.executable, "-c", DRIVER, *RUN_ARGS, "--", "evolve", "--session", str(session), "--hardware",
+            "--launch-run", "--policy", _policy(), "--run-seconds", "30", "--iterations", "1"]
+
+
+def _reset() -> None:
+    """The twin back to its start (standing in the default pose): the previous test left it crouched on the
+    ground."""
+    m = eat_twin_control_t()
+    m.command = TwinControl.RESET
+    lcm.LCM(URL).publish("eat_twin_control", m.encode())
+    time.sleep(0.3)
+
+
+@pytest.fixture(scope="module")
+def twin():
+    proc = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--lcm-url", URL, "--quiet",
+                             "--rt-priority", "10", "--seconds", "120"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=_env())
+    wait_for_twin_state(URL, proc)
+    yield proc
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+class Wizard:
+    """The wizard process and what its terminal (a pty) or its pipes show."""
+
+    def __init__(self, session, tty: bool) -> None:
+        self.session, self.tty, self._out = session, tty, []
+        if tty:
+            master, slave = os.openpty()
+            self.proc = subprocess.Popen(_wizard_args(session), stdin=slave, stdout=slave, stderr=slave, env=_env(),
+                                         start_new_session=True, preexec_fn=_controlling_terminal)
+            os.close(slave)
+            self.terminal = master
+            self._readers = [threading.Thread(target=self._read_fd, args=(master,), daemon=True)]
+            os.write(master, b"y\ny\n")  # built as shown; start eat-deploy run
+        else:
+            self.proc = subprocess.Popen(_wizard_args(session), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=subprocess.PIPE, env=_env())
+            self._readers = [threading.Thread(target=self._read_fd, args=(f.fileno(),), daemon=True)
+                             for f in (self.proc.stdout, self.proc.stderr)]
+            self.proc.stdin.write(b"y\ny\n")
+            self.proc.stdin.flush()
+        for r in self._readers:
+            r.start()
+
+    def _read_fd(self, fd: int) -> None:
+        while True:
+            try:
+                data = os.read(fd, 4096)
+            except OSError:  # the pty once the wizard has exited (EIO)
+                data = b""
+            if not data:
+                return
+            self._out.append(data)
+
+    def text(self) -> str:
+        return b"".join(self._out).decode(errors="replace")
+
+    def interrupt(self) -> None:
+        if self.tty:
+            os.write(self.terminal, b"\x03")  # Ctrl-C typed on the terminal
+        else:
+            self.proc.send_signal(signal.SIGINT)  # to the wizard alone: it forwards one SIGINT to run
+
+    def finish(self, timeout: float = 60) -> int:
+        code = self.proc.wait(timeout)
+        for r in self._readers:
+            r.join(5)
+        if self.tty:
+            os.close(self.terminal)
+        return code
+
+
+def _controlling_terminal() -> None:
+    """In the child, a session leader: the pty on its standard input becomes its controlling terminal."""
+    fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+
+def _walking_wizard(tmp_path, tty: bool, walk_s: float = 0.5) -> Wizard:
+    """A wizard whose run has walked ``walk_s``; a second try when run stopped by itself first (a stale-state
+    stop on a VM stall of the realtime twin, sessions.stopped_on_stale_state)."""
+    for attempt in range(2):
+        w = Wizard(tmp_path / f"session{attempt}", tty)
+        end = time.monotonic() + 60
+        while time.monotonic() < end and w.proc.poll() is None and "running for 30 s" not in w.text():
+            time.sleep(0.02)
+        time.sleep(walk_s)
+        if "running for 30 s" in w.text() and "SAFETY" not in w.text() and w.proc.poll() is None:
+            return w
+        w.proc.kill()
+        w.finish()
+        assert attempt == 0, w.text()
+    raise AssertionError("unreachable")
+
+
+def _check_the_stop(w: Wizard, wire: Wire, t_signal: float) -> None:
+    """run walked until the interrupt, then soft-stopped (one SIGINT: the stand gains, not damping at once) and
+    damped last, by its log (send times) and on the wire; the wizard journalled the open trial, which a resume
+    returns to."""
+    sent = [(e.timestamp / 1e6, float(decode_leg_control_command(e.data)["kp_joint"].max()))
+            for e in scan_log(w.session / "trials" / "001" / "run.lcm").events if e.channel == "spi_debug_cmd"]
+    assert sum(kp == safety.POLICY_KP for t, kp in sent if t < t_signal) >= 10  # walking
+    after = [kp for t, kp in sent if t > t_signal + 0.1]
+    assert after and safety.POLICY_KP not in after, "a walking command after the interrupt"
+    assert safety.STAND_KP in after and after[-1] == 0.0
+    heard = wire.kp()
+    last_walk = max(i for i, kp in enumerate(heard) if kp == safety.POLICY_KP)
+    assert safety.STAND_KP in heard[last_walk:] and heard[-1] == 0.0  # the robot's side: soft stop, damping last
+    events = read_events(w.session / JOURNAL_NAME)
+    assert [e["event"] for e in events][-2:] == ["build", "rerun"]
+    assert "interrupted (Ctrl-C, exit 130)" in events[-1]["reason"]
+    s = Session(w.session, readonly=True)
+    assert s.pending is not None and s.pending.index == 1 and not s.trials
+
+
+@pytest.mark.parametrize("tty", [False, True], ids=["sigint-to-the-wizard", "ctrl-c-on-its-terminal"])
+def test_ctrl_c_reaches_run_once_run_soft_stops_then_the_wizard_saves_and_exits_130(twin, tmp_path, tty):
+    """A SIGINT to the wizard is forwarded to run; a Ctrl-C on the terminal goes to its foreground process group,
+    run's while it runs. Either way run gets one SIGINT (a second one would make it damp at once)."""
+    _reset()
+    wire = Wire(URL)
+    try:
+        w = _walking_wizard(tmp_path, tty)
+        t_signal = time.time()
+        w.interrupt()
+        code = w.finish()
+    finally:
+        wire.close()
+    text = " ".join(w.text().split())  # a dumb terminal wraps at 80 columns
+    assert code == ExitCode.INTERRUPTED, text
+    assert "eat-deploy run: interrupted, exit 130 after its soft stop" in text
+    assert "interrupted: everything so far is saved in" in text
+    _check_the_stop(w, wire, t_signal)

@@ -91,7 +91,9 @@ def test_a_stopped_gamepad_stream_is_a_takeover_after_50_ms(session):
 def test_a_bad_command_in_runs_name_is_answered_on_arrival(session, name):
     r = _trial(session, name)
     assert r.guard_reasons == ["bad_command"] and r.takeover_ms < ON_ARRIVAL_MS, r.as_dict()
-    assert r.run_exit == ExitCode.TAKEOVER  # the real run, resumed, stops at the guard's takeover
+    # the real run, resumed after its 100 ms freeze, stops on whichever it sees first: its state gone stale (the
+    # freeze) or the guard's takeover
+    assert r.run_exit in (ExitCode.STALE, ExitCode.TAKEOVER), r.as_dict()
 
 
 @netns

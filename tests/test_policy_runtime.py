@@ -80,6 +80,7 @@ def test_every_bundled_policy_loads_and_steps_without_torch():
         import sys
         from pathlib import Path
         import numpy as np
+        from eat_deploy.control.policy_step import ObsSpec
         from eat_deploy.policy.base import BUNDLED_DIR, load_policy
         from sim_twin.embodiment import Embodiment
 
@@ -89,7 +90,7 @@ def test_every_bundled_policy_loads_and_steps_without_torch():
             pol = load_policy(path)
             pol.reset(shapes)
             for _ in range(3):
-                a = pol.act(np.zeros((2, 45), np.float32))
+                a = pol.act(ObsSpec.of(pol).zeros(2))
             assert a.shape == (2, 12) and np.isfinite(a).all(), path
         heavy = {"torch", "mujoco", "scipy", "onnx", "onnxscript", "h5py", "rsl_rl", "matplotlib"}
         assert not heavy & {m.partition(".")[0] for m in sys.modules}, heavy & set(sys.modules)

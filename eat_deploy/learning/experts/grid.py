@@ -58,9 +58,10 @@ class LocalPool:
         return [(f, f.result()) for f in done]
 
     def abort(self) -> None:
-        """Stop the workers now (Ctrl-C, SIGTERM): each keeps its last checkpoint, ``--resume`` continues."""
+        """Stop the workers now (Ctrl-C, SIGTERM): each keeps its last checkpoint (written whole or not at all),
+        ``--resume`` continues.  SIGKILL: a worker may have inherited SIGTERM ignored."""
         for proc in list(getattr(self.ex, "_processes", {}).values()):
-            proc.terminate()
+            proc.kill()
         self.ex.shutdown(wait=False, cancel_futures=True)
 
     def close(self) -> None:

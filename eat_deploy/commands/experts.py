@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_THREADS, EmbodimentText, Json, Threads
+from eat_deploy.cli_common import DEFAULT_THREADS, Command, EmbodimentText, Json, Threads, parse_command
 from eat_deploy.errors import UserError
 from eat_deploy.learning.experts.gate import CHECK_SEED, GATE_EPISODES, GATE_SEED
 from eat_deploy.learning.experts.registry import EXPERTS_DIR, load_manifest
@@ -144,27 +144,23 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     def gait(
         policy: str = typer.Option(..., help="policy name or path (an expert folder)"),
         embodiment: EmbodimentText = None,
-        command: str = typer.Option("0.5,0,0", help="velocity command vx,vy,yaw (m/s, m/s, rad/s) of a "
-                                    "command-conditioned (48-D) policy; a 45-D one walks at its fixed 0.5 m/s"),
+        command: Command = None,
         seconds: float = typer.Option(2.0, help="seconds in the diagram (after 1 s of settling)"),
         out: Path = typer.Option(..., help="PNG file to write"),
         as_json: Json = False,
     ) -> None:
         """Gait diagram: foot height and contact of each foot over SECONDS, as a PNG."""
-        from eat_deploy.control.setup import resolve_embodiment, resolve_policy
+        from eat_deploy.control.setup import check_command_fits, resolve_embodiment, resolve_policy
         from eat_deploy.learning.experts.gait import gait_diagram
+        from sim_twin.policy_io import FORWARD_COMMAND
 
         check_writable(out, "gait diagram")
-        try:
-            cmd = [float(v) for v in command.split(",")]
-        except ValueError:
-            cmd = []
-        if len(cmd) != 3:
-            raise UserError(f"--command must be vx,vy,yaw, got {command!r}")
+        fixed = parse_command(command)
         if seconds <= 0:
             raise UserError("--seconds must be positive")
         pol = resolve_policy(policy)
-        res = gait_diagram(pol, resolve_embodiment(embodiment, None, pol), out, cmd, seconds)
+        check_command_fits(pol, fixed)
+        res = gait_diagram(pol, resolve_embodiment(embodiment, None, pol), out, fixed or FORWARD_COMMAND, seconds)
         if as_json:
             print(json.dumps(res))
         else:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+
 
 def stopped_on_stale_state(run) -> bool:
     """``eat-deploy run`` damped and exited 4 on stale state: the safety layer's answer to a VM stall of the
@@ -28,3 +31,17 @@ def wait_for_twin_state(url: str, twin, timeout: float = 30.0) -> None:
     died = twin.poll() is not None
     why = twin.stderr.read() if died and twin.stderr is not None else ""
     assert seen, f"no state from the twin within {timeout} s" + (f" (exited {twin.returncode}: {why})" if died else "")
+
+
+def interrupt_and_wait(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """End a twin (or any eat-deploy process) as an operator would: resume it if frozen, Ctrl-C, then a kill
+    if it has not exited within ``timeout``."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGCONT)
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout)

@@ -20,7 +20,7 @@ import lcm
 import numpy as np
 import pytest
 from conftest import NETNS_URL
-from sessions import wait_for_twin_state
+from sessions import interrupt_and_wait, wait_for_twin_state
 from wire import Wire
 
 from calibration.twin_id import excitation
@@ -64,23 +64,12 @@ def _start_twin(args: list[str]) -> subprocess.Popen:
     return twin
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGCONT)
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-
-
 @pytest.fixture(scope="module")
 def stand_twin():
     twin = _start_twin([sys.executable, "-c", TWIN, URL, "stand"])
     time.sleep(0.5)  # the legs, unpowered, settle hanging
     yield twin
-    _stop(twin)
+    interrupt_and_wait(twin)
 
 
 def _excite(log, *args: str) -> subprocess.Popen:
@@ -237,7 +226,7 @@ def test_on_the_ground_the_excitation_tips_the_twin_over_and_trips_on_tilt(stand
         log = tmp_path / "ground.lcmlog"
         proc, out, err = _excite_through(log, "--json")
     finally:
-        _stop(twin)
+        interrupt_and_wait(twin)
         stand_twin.send_signal(signal.SIGCONT)
     assert proc.returncode == ExitCode.TILT, out + err
     res = json.loads(out)
@@ -256,7 +245,7 @@ def test_a_robot_lying_on_its_back_is_refused_with_nothing_sent(stand_twin, tmp_
         proc = _excite(tmp_path / "back.lcmlog")
         _, err = proc.communicate(timeout=30)
     finally:
-        _stop(twin)
+        interrupt_and_wait(twin)
         stand_twin.send_signal(signal.SIGCONT)
     assert proc.returncode == ExitCode.REFUSED, err
     assert err.strip().splitlines()[-1].startswith("error: refusing to start: tilted: roll ")

@@ -21,7 +21,7 @@ import time
 import lcm
 import pytest
 from conftest import NETNS_URL
-from sessions import wait_for_twin_state
+from sessions import interrupt_and_wait, wait_for_twin_state
 from wire import Wire
 
 from eat_deploy.control import safety
@@ -80,12 +80,7 @@ def twin():
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=_env())
     wait_for_twin_state(URL, proc)
     yield proc
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(10)
+    interrupt_and_wait(proc)
 
 
 class Wizard:

@@ -40,8 +40,8 @@ from sim_twin.policy_io import (
 
 #: dims of the velocity command block (vx, vy, yaw rate)
 COMMAND_DIM = 3
-#: the layout of a policy whose config names none, by its observation dims
-_LAYOUT_BY_DIM = {45: "v1", 48: "v1+command"}
+#: the layout of a policy whose config names none (older checkpoints), by its observation dims
+_LAYOUT_BY_DIM = {layout_dim(name): name for name in ("v1", "v1+command")}
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class ObsSpec:
                                   f"observation builder makes the layouts {', '.join(LAYOUTS)} only")
         else:
             dims = (obs.get("obs_dim"), (cfg.get("architecture") or {}).get("obs_dim"), cfg.get("obs_dim"))
-            dim = next((int(d) for d in dims if d is not None), 45)
+            dim = next((int(d) for d in dims if d is not None), layout_dim("v1"))
             if dim not in _LAYOUT_BY_DIM:
                 raise PolicyError(f"the policy takes {dim} observation dims; the observation builder makes 45 "
                                   f"(or 48 with the command block)")

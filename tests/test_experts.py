@@ -297,13 +297,20 @@ def test_an_aborted_pool_stops_its_workers_and_sigterm_interrupts_the_grid():
     while time.monotonic() < deadline and not started():
         time.sleep(0.05)
     time.sleep(1.0)  # the job is picked up by the worker (spawned: it imports this package first)
-    workers = list(pool.ex._processes.values())
+    pids = [w.pid for w in pool.ex._processes.values()]
     assert started() and not future.done()
-    t0 = time.monotonic()
     pool.abort()
-    for w in workers:
-        w.join(5)
-    assert not any(w.is_alive() for w in workers) and time.monotonic() - t0 < 5
+
+    def running(pid: int) -> bool:  # a zombie (killed, not yet reaped by the pool's thread) runs nothing
+        try:
+            return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(running(p) for p in pids):
+        time.sleep(0.05)
+    assert not any(running(p) for p in pids)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt), grid._sigterm_interrupts():
         os.kill(os.getpid(), signal.SIGTERM)

@@ -43,6 +43,7 @@ OPTIONAL_MODULES: dict[str, ExtraModule] = {
     "sklearn": ExtraModule("scikit-learn", "scikit-optimize", ("evolve",)),
     "matplotlib": ExtraModule("matplotlib", "matplotlib", ("train", "evolve", "replay")),
     "mcap": ExtraModule("mcap", "mcap", ("replay",)),
+    "foxglove": ExtraModule("foxglove-sdk", "foxglove-sdk", ("foxglove", "replay")),
     "ray": ExtraModule("Ray", "ray", ("ray",)),
 }
 

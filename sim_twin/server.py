@@ -111,6 +111,8 @@ class TwinServer:
             lc.subscribe(CHANNELS["control"], self._on_control),
         ]
         self._turn_callbacks: list[Callable[[], None]] = []
+        #: called as ``observer(channel, data)`` after every message the twin publishes (a live view)
+        self.observers: list[Callable[[str, bytes], None]] = []
 
     def _set_rates(self) -> None:
         dt = self.twin.dt
@@ -137,6 +139,8 @@ class TwinServer:
         self.stats.published += 1
         if self._log is not None:
             self._log.write_event(time.time_ns() // 1000, channel, data)
+        for observer in self.observers:
+            observer(channel, data)
 
     def publish_state(self) -> None:
         """One controller tick's messages: joint data, state estimate, applied command."""

@@ -171,6 +171,8 @@ def test_mcap_export_reads_back_with_equal_counts(run_log, tmp_path):
         summary = reader.get_summary()
         counts: dict[str, int] = {}
         for schema, channel, message in reader.iter_messages():
+            if channel.topic.startswith("/"):  # the scene's Foxglove topics: tests/test_live_view.py
+                continue
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             msg = json.loads(message.data)
             if channel.topic == "leg_control_data":
@@ -178,7 +180,8 @@ def test_mcap_export_reads_back_with_equal_counts(run_log, tmp_path):
                 assert set(json.loads(schema.data)["properties"]) == {"q", "qd", "p", "v", "tau_est"}
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
     assert counts == {k: v["count"] for k, v in s["channels"].items()}
-    assert sum(summary.statistics.channel_message_counts.values()) == s["events"]
+    lcm_ids = {i for i, ch in summary.channels.items() if not ch.topic.startswith("/")}
+    assert sum(n for i, n in summary.statistics.channel_message_counts.items() if i in lcm_ids) == s["events"]
 
 
 def test_csv_export(run_log, tmp_path):

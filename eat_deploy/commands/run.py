@@ -28,6 +28,7 @@ from eat_deploy.cli_common import (
 )
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
+from eat_deploy.live import DEFAULT_HOST, DEFAULT_PORT, FoxgloveFlag, FoxgloveHost, FoxglovePort
 from eat_deploy.paths import check_text, check_writable
 
 
@@ -64,6 +65,9 @@ def run(
         "--no-gamepad", help="Do not steer a command-conditioned policy from the gamepad: walk at --command "
         "instead (without it, run refuses to start such a policy when no gamepad stream arrives).")] = False,
     command: Command = None,
+    foxglove: FoxgloveFlag = False,
+    foxglove_port: FoxglovePort = DEFAULT_PORT,
+    foxglove_host: FoxgloveHost = DEFAULT_HOST,
 ) -> None:
     """Run a policy on the Mini Cheetah (or its twin) over LCM: stand up, wait for go, walk, damp.
 
@@ -115,6 +119,11 @@ def run(
         offsets = load_offsets(joint_offsets)
     except OffsetError as exc:
         raise UserError(f"refusing to start: {exc}", ExitCode.REFUSED) from None
+    live = None
+    if foxglove:  # before LCM is opened: a missing extra or a busy port stops here, nothing sent
+        from eat_deploy.live.server import start as start_live
+
+        live = start_live(foxglove_port, e, foxglove_host, name="eat-deploy run")
     lc, url = open_lcm(lcm_url)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL)) if log else None
     config = ControllerConfig(
@@ -128,6 +137,13 @@ def run(
     # the senders of leg_control_data, from the udpm packets (not in lock step: the twin waits for commands)
     watch = None if lockstep else PublisherWatch.open(url)
     ctrl = Controller(lc, pol, e, config, clock=clock, recorder=recorder, log=lambda m: console.print(m), watch=watch)
+    if live is not None:
+        from eat_deploy.live.scene import INCOMING
+
+        live.listen(lc, INCOMING)  # the state in (kept in the LCM callback), the commands out through the tap
+        ctrl.telemetry.taps.append(live.feed)
+        console.print(f"live view: ws://{foxglove_host}:{live.port} (Foxglove: Open connection; layout "
+                      "eat_deploy/live/layout.json, docs/robot.md, 'Live view in Foxglove')")
     if not quiet and not json_out:
         console.print(f"run: policy {ctrl.telemetry.policy!r}, embodiment {e}, LCM {url or 'default'}"
                       + (", lock-step" if lockstep else "") + (", no guard" if no_guard else ", through the guard"))
@@ -136,6 +152,8 @@ def run(
     try:
         with interrupt_to(ctrl), dash if dash is not None else nullcontext():
             on_step = dash.update if dash is not None else None
+            if live is not None:
+                on_step = live.after(on_step)  # one frame per step, after the command is out
             try:
                 if not ctrl.done:
                     if lockstep:
@@ -156,6 +174,8 @@ def run(
         ctrl.close()
         if recorder is not None:
             recorder.close()
+        if live is not None:
+            live.close()
     summary = ctrl.summary()
     if log:
         summary["log"] = str(log)
@@ -167,33 +187,72 @@ def run(
 
 
 def bench_loop(
-    seconds: Annotated[float, typer.Option(help="Seconds under the policy.")] = 60.0,
+    seconds: Annotated[float, typer.Option(help="Seconds under the policy (with --foxglove: per condition, the run "
+                                           "lasts twice as long).")] = 60.0,
     policy: Annotated[str | None, typer.Option(help="Policy (default: bundled eat / ppo-single, else stand).")] = None,
+    embodiment: EmbodimentText = None,
     json_out: Json = False,
     rt_priority: Annotated[int, typer.Option(
         "--rt-priority", min=0, max=99,
         help="SCHED_FIFO priority of the control loop, as recommended on the robot laptop (0: normal; falls back "
         "to normal, with a warning, where it is not permitted).")] = RECOMMENDED_RT_PRIORITY,
+    foxglove: Annotated[bool, typer.Option(
+        "--foxglove", help="One run with the Foxglove live view wired in and a client subscribed, its publishing "
+        "switched off and on every second: the figures of both conditions and their difference (needs the "
+        "[foxglove] extra).")] = False,
 ) -> None:
-    """Control-loop timing against the twin (twin in a thread, memq://, never the network)."""
-    from eat_deploy.control.bench import measure_loop
-    from eat_deploy.control.setup import default_embodiment, resolve_policy
+    """Control-loop timing against the twin (twin in a thread, memq://, never the network).
+
+    Exits with the controller's exit code (else 1) when it measured nothing (the policy refused the shape,
+    no policy step), saying why in one line.
+    """
+    from eat_deploy.control.bench import compare_live, measure_loop
+    from eat_deploy.control.setup import default_embodiment, parse_embodiment, resolve_policy
 
     if seconds <= 0:
         raise UserError("--seconds must be positive")
     pol = resolve_policy(policy, allow_stand_fallback=True)
-    result = measure_loop(seconds, pol, embodiment=default_embodiment(pol), rt_priority=rt_priority)
-    if result.get("rt_priority_error"):  # not permitted: measured at normal priority (the JSON says so)
+    e = parse_embodiment(embodiment) if embodiment is not None else default_embodiment(pol)
+    if foxglove:
+        import eat_deploy.live.server  # noqa: F401 - a missing [foxglove] extra stops here, in one line
+
+        result = compare_live(seconds, pol, embodiment=e, rt_priority=rt_priority)
+        run = result["run"]
+    else:
+        result = run = measure_loop(seconds, pol, embodiment=e, rt_priority=rt_priority)
+    if not run["policy_steps"]:
+        raise UserError(f"bench loop measured nothing: {run['stop_reason'] or 'no policy step'} (policy "
+                        f"{run['policy']!r}, embodiment {e}); pick a policy and --embodiment it accepts",
+                        run["exit_code"] or ExitCode.ERROR)
+    if run["exit_code"]:  # it measured, but less than asked: a safety event ended the run early
+        print(f"warning: the run ended after {run['seconds']:g} s under the policy: {run['stop_reason']}; the "
+              "figures cover that part", file=sys.stderr)
+    if run.get("rt_priority_error"):  # not permitted: measured at normal priority (the JSON says so)
         from eat_deploy.realtime import refused_priority_line
 
-        print(f"warning: {refused_priority_line(result['rt_priority_error'])}; measured at normal priority",
+        print(f"warning: {refused_priority_line(run['rt_priority_error'])}; measured at normal priority",
               file=sys.stderr)
     if json_out:
         print(json.dumps(result), flush=True)
+    elif foxglove:
+        _print_comparison(result)
     else:
         for k, v in result.items():
             print(f"{k:>26}: {v}")
     sys.stdout.flush()
+
+
+def _print_comparison(result: dict) -> None:
+    from eat_deploy.control.bench import COMPARED
+
+    run, plain, live, diff = result["run"], result["plain"], result["foxglove"], result["difference"]
+    print(f"one run of {run['seconds']} s under {run['policy']!r}, embodiment {run['embodiment']}, rt priority "
+          f"{run['rt_priority']}; the live view publishing in every other {result['alternate_s']:g} s")
+    print(f"{'':>26}  {'plain':>10}  {'foxglove':>10}  {'difference':>10}")
+    for k in ("policy_steps", *COMPARED):
+        print(f"{k:>26}  {plain.get(k)!s:>10}  {live.get(k)!s:>10}  {diff.get(k, '')!s:>10}")
+    print(f"{'live view':>26}  {run['live_frames']} frames published (flush p50 {run['live_flush_p50_ms']} ms, "
+          f"p99 {run['live_flush_p99_ms']} ms), {run['client_messages']} messages received by the client")
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -11,6 +11,7 @@ import typer
 
 from eat_deploy.cli_common import DEFAULT_RT_PRIORITY, DEFAULT_SEED, Json, LcmUrl, Log, Seed
 from eat_deploy.errors import UserError
+from eat_deploy.live import DEFAULT_HOST, DEFAULT_PORT, FoxgloveFlag, FoxgloveHost, FoxglovePort
 from eat_deploy.paths import check_text, check_writable
 
 
@@ -51,6 +52,9 @@ def twin(
     allow_network: Annotated[bool, typer.Option(
         "--allow-network", help="Allow a udpm URL with ttl > 0 (the twin's fake robot state then leaves this "
         "host, where a robot's controller could take it for the robot).")] = False,
+    foxglove: FoxgloveFlag = False,
+    foxglove_port: FoxglovePort = DEFAULT_PORT,
+    foxglove_host: FoxgloveHost = DEFAULT_HOST,
 ) -> None:
     """Run the MuJoCo twin behind the Mini Cheetah's LCM channels (headless by default)."""
     from rich.console import Console
@@ -88,6 +92,14 @@ def twin(
         log.absolute().parent.mkdir(parents=True, exist_ok=True)
     server = TwinServer(sim, lc, record=log)
     console = Console(stderr=True, highlight=False)
+    live = None
+    if foxglove:
+        from eat_deploy.live.server import start as start_live
+
+        live = start_live(foxglove_port, e, foxglove_host, name="eat-deploy twin")
+        server.observers.append(live.feed_and_flush_when_due)  # a frame per 10 leg_control_data (50 Hz)
+        console.print(f"live view: ws://{foxglove_host}:{live.port} (Foxglove: Open connection; layout "
+                      "eat_deploy/live/layout.json)", soft_wrap=True)
     from eat_deploy.realtime import refused_priority_line, set_realtime_priority
 
     problem = set_realtime_priority(rt_priority)  # the twin is a rehearsal tool: warn, keep going
@@ -130,6 +142,8 @@ def twin(
         server.close()
         if viewer_handle is not None:
             viewer_handle.close()
+        if live is not None:
+            live.close()
     result = {"embodiment": e.to_list(), "terrain": terrain, "pacing": pacing, "estimator": sim.estimator,
               "sim_time_s": round(sim.time, 4),
               "commands": server.stats.commands, "bad_commands": server.stats.bad_commands,

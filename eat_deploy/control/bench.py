@@ -13,18 +13,28 @@ late), ``jitter_p99_ms`` (<= 1 ms; |step start - scheduled time|), ``state_to_co
 (<= 2 ms; newest ``leg_control_data`` received -> command published).  Caveat: the twin's
 Python thread shares the GIL with the controller, which a real deployment (controller alone
 in its process, robot elsewhere) does not; the switch interval is lowered to 0.2 ms.
+
+:func:`compare_live` (``bench loop --foxglove``) measures the loop with and without the Foxglove live
+view publishing in one run: ``run --foxglove``'s wiring, a client in a second process subscribed to
+every topic (:mod:`eat_deploy.live.client`), the publishing switched on and off every second, each
+policy step counted under the condition it ran in; both figures and their difference are reported.
+Interleaving keeps the comparison fair on a shared machine, whose load drifts between two runs.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 import sys
 import threading
 import time
 
 import lcm
+import numpy as np
 
 from eat_deploy.control.controller import Controller, ControllerConfig
+from eat_deploy.control.modes import Mode
 from eat_deploy.control.runners import run_realtime
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.realtime import set_realtime_priority
@@ -68,11 +78,14 @@ class TwinThread(threading.Thread):
 
 
 def measure_loop(
-    seconds: float = 60.0, policy=None, embodiment: Embodiment | None = None, rt_priority: int = 0
+    seconds: float = 60.0, policy=None, embodiment: Embodiment | None = None, rt_priority: int = 0, live=None,
+    on_step=None,
 ) -> dict:
     """Run the realtime controller against the twin thread for ``seconds`` under the policy.
 
     ``rt_priority`` > 0 puts the controller thread (only) on SCHED_FIFO, as ``run --rt-priority``.
+    ``live``: an ``eat_deploy.live.server.LiveView`` wired as ``run --foxglove`` wires it (``on_step``: the
+    runner's hook instead of its flush).
     """
     from eat_deploy.policy.base import load_policy
 
@@ -86,12 +99,19 @@ def measure_loop(
     sys.setswitchinterval(0.0002)
     twin = TwinThread(lc_twin, e)
     ctrl = Controller(lc_ctrl, policy, e, ControllerConfig(seconds=seconds, auto_go=True), clock=time.monotonic)
+    if live is not None:
+        from eat_deploy.live.scene import INCOMING
+
+        live.listen(lc_ctrl, INCOMING)
+        ctrl.telemetry.taps.append(live.feed)
+        on_step = on_step or live.after()
     twin.rt_priority = max(0, rt_priority - 1)
     twin.start()
     problem = set_realtime_priority(rt_priority)
     t0 = time.monotonic()
+    frames0 = live.frames if live is not None else 0
     try:
-        run_realtime(ctrl, keyboard=False)
+        run_realtime(ctrl, keyboard=False, on_step=on_step)
     finally:
         twin.stop.set()
         twin.join(timeout=2.0)
@@ -102,6 +122,9 @@ def measure_loop(
     s = ctrl.summary()
     return {
         "seconds": s["seconds"],
+        "policy_steps": s["policy_steps"],
+        "exit_code": s["exit_code"],
+        "stop_reason": s["stop_reason"],
         "policy": s["policy"],
         "embodiment": s["embodiment"],
         "loop_hz": s["loop_hz"],
@@ -124,4 +147,111 @@ def measure_loop(
         "transport": "memq (twin thread + bridge, same process)",
         "rt_priority": rt_priority if problem is None else 0,
         "rt_priority_error": problem,
+        **(_live_figures(live, frames0) if live is not None else {}),
     }
+
+
+#: the figures compared between the loop without and with the live view publishing
+COMPARED = ("deadline_misses", "skipped_periods", "state_to_command_p50_ms", "state_to_command_p99_ms",
+            "jitter_p99_ms", "inference_p99_ms")
+#: compare_live switches the live view's publishing on and off this often [s]
+ALTERNATE_S = 1.0
+
+
+class Alternation:
+    """The runner's on_step of :func:`compare_live`: the live view publishes in every other ``period``-long block,
+    and each policy step's figures go to the condition it ran under (the condition changes only here, so the
+    steps since the previous call all ran under the one set then)."""
+
+    def __init__(self, live, period: float = ALTERNATE_S) -> None:
+        self.live, self.period = live, period
+        self._publish = live.after()  # as run publishes: the frame on the next state after the step
+        self.on = False
+        self.t0: float | None = None
+        self.pools = {c: {"state_to_command_ms": [], "lateness_ms": [], "inference_ms": [], "skipped_periods": 0,
+                          "policy_steps": 0} for c in ("plain", "foxglove")}
+        self._seen = (0, 0, 0, 0)
+
+    def __call__(self, ctrl) -> None:
+        st = ctrl.stats
+        now = (len(st.state_to_command_ms), len(st.lateness_ms), len(st.inference_ms), st.skipped_periods)
+        policy = ctrl.mode == Mode.POLICY
+        if policy and self.t0 is None:
+            self.t0 = time.monotonic()
+        if policy and self._seen[0] > 0:  # samples of this block's condition (the first step's warm-up left out)
+            pool = self.pools["foxglove" if self.on else "plain"]
+            pool["state_to_command_ms"] += st.state_to_command_ms[self._seen[0]:now[0]]
+            pool["lateness_ms"] += st.lateness_ms[self._seen[1]:now[1]]
+            pool["inference_ms"] += st.inference_ms[self._seen[2]:now[2]]
+            pool["skipped_periods"] += now[3] - self._seen[3]
+            pool["policy_steps"] += now[0] - self._seen[0]
+        self._seen = now
+        if self.t0 is not None:
+            self.on = int((time.monotonic() - self.t0) / self.period) % 2 == 1
+        self.live.paused = not self.on
+        if self.on:
+            self._publish(ctrl)
+
+    def figures(self, condition: str) -> dict:
+        from eat_deploy.control.controller import MISS_LATENESS_S
+
+        p = self.pools[condition]
+        pct = lambda v, q: round(float(np.percentile(v, q)), 4) if v else None  # noqa: E731
+        jitter = [abs(v) for v in p["lateness_ms"]]
+        return {
+            "policy_steps": p["policy_steps"],
+            "deadline_misses": sum(v > MISS_LATENESS_S * 1e3 for v in p["lateness_ms"]),
+            "skipped_periods": p["skipped_periods"],
+            "state_to_command_p50_ms": pct(p["state_to_command_ms"], 50),
+            "state_to_command_p99_ms": pct(p["state_to_command_ms"], 99),
+            "state_to_command_max_ms": round(max(p["state_to_command_ms"]), 4) if p["state_to_command_ms"] else None,
+            "jitter_p99_ms": pct(jitter, 99),
+            "inference_p99_ms": pct(p["inference_ms"], 99),
+        }
+
+
+def compare_live(seconds: float, policy=None, embodiment: Embodiment | None = None, rt_priority: int = 0,
+                 subscribe_timeout: float = 20.0) -> dict:
+    """One run of ``2 * seconds`` with the live view wired in and a client subscribed in another process; its
+    publishing alternates off and on every second (:class:`Alternation`).  Returns the run, the figures of
+    either condition and their difference (foxglove - plain)."""
+    from eat_deploy.live.server import LiveView
+
+    live = LiveView(port=0, embodiment=embodiment or STOCK, name="eat-deploy bench loop")
+    client = subprocess.Popen([sys.executable, "-m", "eat_deploy.live.client", str(live.port), str(2 * seconds + 120)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    alternation = Alternation(live)
+    try:
+        end = time.monotonic() + subscribe_timeout
+        while not live.watched() and time.monotonic() < end and client.poll() is None:
+            time.sleep(0.05)
+        if not live.watched():
+            raise RuntimeError("the live view's client did not subscribe "
+                               f"({client.stderr.read() if client.poll() is not None else 'timeout'})")
+        run = measure_loop(2 * seconds, policy, embodiment, rt_priority, live=live, on_step=alternation)
+    finally:
+        live.close()  # the client sees the server go and prints what it received
+        try:
+            out, _ = client.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            client.kill()
+            out, _ = client.communicate()
+    received = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+    run["client_messages"] = received.get("messages", 0)
+    run["client_topics"] = received.get("topics", {})
+    plain, with_live = alternation.figures("plain"), alternation.figures("foxglove")
+    diff = {k: _minus(with_live.get(k), plain.get(k)) for k in COMPARED}
+    return {"run": run, "plain": plain, "foxglove": with_live, "difference": diff, "alternate_s": ALTERNATE_S}
+
+
+def _live_figures(live, frames0: int) -> dict:
+    ms = np.asarray(live.flush_ms[frames0:] if len(live.flush_ms) >= frames0 else live.flush_ms)
+    return {"live_frames": live.frames - frames0,
+            "live_flush_p50_ms": round(float(np.percentile(ms, 50)), 4) if ms.size else None,
+            "live_flush_p99_ms": round(float(np.percentile(ms, 99)), 4) if ms.size else None}
+
+
+def _minus(a, b):
+    if a is None or b is None:
+        return None
+    return round(a - b, 4)

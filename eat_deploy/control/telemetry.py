@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import lcm
@@ -72,11 +73,15 @@ class Telemetry:
         self.policy = policy
         self.embodiment = [float(v) for v in np.asarray(embodiment).reshape(3)]
         self.sequence = 0
+        #: observers of every message sent, called as ``tap(channel, data)`` after the publish (the live view)
+        self.taps: list[Callable[[str, bytes], None]] = []
 
     def publish(self, channel: str, data: bytes) -> None:
         self.lc.publish(channel, data)
         if self.recorder is not None:
             self.recorder.write(channel, data)
+        for tap in self.taps:
+            tap(channel, data)
 
     def send(
         self,

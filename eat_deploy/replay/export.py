@@ -1,12 +1,19 @@
-"""Export a log to MCAP (JSON messages with JSON schemas: Foxglove, PlotJuggler) and to CSV.
+"""Export a log to MCAP (Foxglove's schemas for the 3D scene, JSON for every LCM message) and to CSV.
 
-MCAP: one MCAP channel per (LCM channel, type); topic = the LCM channel name; schema name = the
-LCM type name, encoding ``jsonschema`` generated from the lcm-gen class (field names, LCM
-types, array dimensions); message encoding ``json``; ``log_time`` = ``publish_time`` = the LCM
-timestamp in ns; ``sequence`` = the LCM event number (mod 2^32).  Messages whose type is
-unknown or that do not decode are exported too, as schema ``lcm_raw``
-(``{"fingerprint": hex, "data_base64": ...}``), so the MCAP holds exactly one message per
-readable LCM event.  Non-finite floats become JSON ``null``.
+MCAP, two parts:
+
+* the LCM messages: one MCAP channel per (LCM channel, type); topic = the LCM channel name; schema
+  name = the LCM type name, encoding ``jsonschema`` generated from the lcm-gen class (field names,
+  LCM types, array dimensions); message encoding ``json``; ``log_time`` = ``publish_time`` = the LCM
+  timestamp in ns; ``sequence`` = the LCM event number (mod 2^32).  Messages whose type is unknown
+  or that do not decode are exported too, as schema ``lcm_raw`` (``{"fingerprint": hex,
+  "data_base64": ...}``), so these topics hold exactly one message per readable LCM event.
+  Non-finite floats become JSON ``null``.
+* the scene, the live view's topics and schemas (:mod:`eat_deploy.live.scene`: ``/joint_states``,
+  ``/tf`` ... as ``foxglove.JointStates``, ``foxglove.FrameTransforms`` ... protobuf, and the JSON
+  ones), one frame per 10 ``leg_control_data`` messages, for the log's embodiment (the telemetry's,
+  else the twin's status, else stock).  The URDF is on ``/robot_description`` and attached as
+  ``mini_cheetah.urdf``.  Scene topics start with ``/``; LCM channel names do not.
 
 CSV: one file per channel (``<channel>.csv``), a header row, then one row per message:
 ``timestamp_us, t_s`` (seconds since the first event of the log), ``eventnum``, then every
@@ -21,10 +28,12 @@ import csv
 import json
 import math
 import re
+import struct
 from pathlib import Path
 
 from eat_deploy.replay.reader import Event
-from lcm_types import type_of
+from lcm_types import eat_telemetry_t, eat_twin_status_t, type_of
+from sim_twin.embodiment import STOCK, Embodiment
 
 _JSON_TYPES = {"int8_t": "integer", "int16_t": "integer", "int32_t": "integer", "int64_t": "integer",
                "byte": "integer", "float": "number", "double": "number", "string": "string",
@@ -76,8 +85,59 @@ def _decode(data: bytes):
         return cls, None
 
 
+def log_embodiment(events: list[Event]) -> Embodiment:
+    """The shape the log's robot had: the first telemetry's, else the twin status's, else the stock robot."""
+    for wanted in (eat_telemetry_t, eat_twin_status_t):
+        for e in events:
+            if type_of(e.data) is wanted:
+                try:
+                    return Embodiment.from_sequence(wanted.decode(e.data).embodiment)
+                except (ValueError, struct.error):
+                    continue
+    return STOCK
+
+
+class _SceneWriter:
+    """The live view's scene topics (:mod:`eat_deploy.live.scene`) into an open MCAP writer."""
+
+    def __init__(self, w, embodiment: Embodiment) -> None:
+        from eat_deploy.live import scene as sc
+
+        self.sc, self.w = sc, w
+        self.scene = sc.Scene(embodiment)
+        self.channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        for topic, cls in sc.MESSAGE_TYPES.items():
+            schema = cls.get_schema()
+            sid = w.register_schema(name=schema.name, encoding=schema.encoding, data=schema.data)
+            self.channels[topic] = w.register_channel(topic=topic, message_encoding=schema.encoding, schema_id=sid)
+        for topic, js in sc.JSON_SCHEMAS.items():
+            sid = w.register_schema(name=js["title"], encoding="jsonschema", data=json.dumps(js).encode())
+            self.channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self.described = False
+
+    def feed(self, channel: str, data: bytes, t_ns: int) -> None:
+        self.scene.feed(channel, data, t_ns)
+        if self.scene.due():
+            self.flush(t_ns)
+
+    def flush(self, t_ns: int) -> None:
+        frame = self.scene.frame()
+        if not self.described and frame:
+            self.described = True
+            frame.insert(0, self.scene.robot_description(t_ns))
+            urdf = self.scene.urdf().encode()
+            self.w.add_attachment(create_time=t_ns, log_time=t_ns, name="mini_cheetah.urdf",
+                                  media_type="application/xml", data=urdf)
+        for topic, t, msg in frame:
+            data = json.dumps(msg, allow_nan=False, separators=(",", ":")).encode() if isinstance(msg, dict) else msg
+            self.w.add_message(channel_id=self.channels[topic], log_time=t, publish_time=t, sequence=0, data=data)
+            self.counts[topic] = self.counts.get(topic, 0) + 1
+
+
 def export_mcap(events: list[Event], path: str | Path) -> dict:
-    """Write the MCAP; returns {"messages": n, "channels": {topic: n}, "raw": n}."""
+    """Write the MCAP; returns {"messages": n, "channels": {topic: n}, "raw": n, "scene": {topic: n},
+    "embodiment": [T, F, H]} (messages and channels: the LCM part)."""
     from mcap.writer import Writer
 
     path = Path(path)
@@ -87,6 +147,8 @@ def export_mcap(events: list[Event], path: str | Path) -> dict:
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="eat-deploy replay")
+        embodiment = log_embodiment(events)
+        scene = _SceneWriter(w, embodiment)
         schemas: dict[str, int] = {}
         channels: dict[tuple[str, str], int] = {}
 
@@ -115,20 +177,47 @@ def export_mcap(events: list[Event], path: str | Path) -> dict:
                           sequence=e.eventnum & 0xFFFFFFFF,
                           data=json.dumps(payload, allow_nan=False, separators=(",", ":")).encode())
             counts[e.channel] = counts.get(e.channel, 0) + 1
+            if msg is not None:
+                scene.feed(e.channel, e.data, t_ns)
+        if events:
+            scene.flush(t_ns)
         w.finish()
-    return {"path": str(path), "messages": sum(counts.values()), "channels": counts, "raw": raw}
+    return {"path": str(path), "messages": sum(counts.values()), "channels": counts, "raw": raw,
+            "scene": scene.counts, "embodiment": embodiment.to_list()}
 
 
-def read_mcap_counts(path: str | Path) -> dict[str, int]:
-    """Messages per topic of an MCAP file, counted by reading every message back (tests, checks)."""
+def is_scene_topic(topic: str) -> bool:
+    """A topic of the scene part (``/joint_states`` ...), not an LCM channel."""
+    return topic.startswith("/")
+
+
+def read_mcap_counts(path: str | Path, scene: bool = False) -> dict[str, int]:
+    """Messages per LCM channel of an MCAP file (``scene``: the scene topics too), counted by reading every
+    message back: JSON parsed, protobuf parsed with the schema's descriptor."""
     from mcap.reader import make_reader
 
     counts: dict[str, int] = {}
     with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages():
-            json.loads(message.data)
+        for schema, channel, message in make_reader(f).iter_messages():
+            if is_scene_topic(channel.topic) and not scene:
+                continue
+            if channel.message_encoding == "json":
+                json.loads(message.data)
+            else:
+                protobuf_class(schema.name, schema.data).FromString(message.data)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
     return counts
+
+
+def protobuf_class(name: str, descriptor_set: bytes):
+    """The protobuf message class of ``name`` from a serialized FileDescriptorSet (an MCAP protobuf schema)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(descriptor_set)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
 
 
 def _flat(name: str, value, out: dict) -> None:

@@ -23,8 +23,6 @@ from sim_twin.embodiment import STOCK, Embodiment
 from sim_twin.terrain import FLAT, Terrain
 
 DEFAULT_DT = 0.001  # Cheetah-Software simulator dynamics_dt
-THIGH_RADIUS = 0.015
-SHANK_RADIUS = 0.01
 TRUNK_GEOM = "trunk"
 FOOT_GEOMS = tuple(f"{leg}_foot" for leg in robot.LEGS)
 #: trunk height of the fixed-base model (the robot on a stand) [m]
@@ -103,7 +101,7 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
         name=f"{name}_thigh",
         type=mujoco.mjtGeom.mjGEOM_CAPSULE,
         fromto=[0, 0, 0, 0, 0, -robot.THIGH_LINK],
-        size=[THIGH_RADIUS, 0, 0],
+        size=[robot.THIGH_RADIUS, 0, 0],
         contype=0,
         conaffinity=1,
         rgba=[0.25, 0.25, 0.28, 1],
@@ -128,7 +126,7 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
         name=f"{name}_shank",
         type=mujoco.mjtGeom.mjGEOM_CAPSULE,
         fromto=[0, 0, 0, 0, 0, -(shank - robot.FOOT_RADIUS)],
-        size=[SHANK_RADIUS, 0, 0],
+        size=[robot.SHANK_RADIUS, 0, 0],
         contype=0,
         conaffinity=1,
         rgba=[0.6, 0.6, 0.62, 1],

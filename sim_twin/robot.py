@@ -34,6 +34,8 @@ KNEE_Y_OFFSET = 0.004  # l4
 HIP_Y = 0.049  # abad pivot y-offset from the trunk centre line
 STOCK_HIP_TO_HIP = 0.38  # abad pivot x-distance front to hind
 FOOT_RADIUS = 0.02
+THIGH_RADIUS = 0.015  # the thigh and shank capsules' radii (collision and drawing)
+SHANK_RADIUS = 0.01
 BODY_SIZE = (0.38, 0.098, 0.10)  # trunk model box (stock length)
 
 # --- masses [kg] and inertias [kg m^2] -------------------------------------------------

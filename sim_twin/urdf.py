@@ -23,9 +23,7 @@ from sim_twin.embodiment import STOCK, Embodiment
 
 ROBOT_NAME = "mini_cheetah"
 TRUNK = "trunk"
-#: drawing radii [m] (the MJCF's capsule radii; the abad link is drawn as the abad motor housing)
-THIGH_RADIUS = 0.015
-SHANK_RADIUS = 0.01
+#: the abad link is drawn as the abad motor housing [m]; thighs and shanks use the MJCF's capsule radii
 ABAD_RADIUS = 0.035
 COLOURS = {"trunk": (0.75, 0.15, 0.12, 1.0), "abad": (0.3, 0.3, 0.33, 1.0), "thigh": (0.25, 0.25, 0.28, 1.0),
            "shank": (0.6, 0.6, 0.62, 1.0), "foot": (0.1, 0.1, 0.1, 1.0)}
@@ -88,11 +86,11 @@ def _link(name: str, e: Embodiment) -> str:
             body = _visual(f'<cylinder radius="{ABAD_RADIUS}" length="{2 * robot.ABAD_LINK:.6g}"/>', "abad",
                            rpy=(np.pi / 2, 0.0, 0.0))
         elif part == "thigh":
-            body = _visual(f'<cylinder radius="{THIGH_RADIUS}" length="{robot.THIGH_LINK:.6g}"/>', "thigh",
+            body = _visual(f'<cylinder radius="{robot.THIGH_RADIUS}" length="{robot.THIGH_LINK:.6g}"/>', "thigh",
                            xyz=(0.0, 0.0, -robot.THIGH_LINK / 2))
         elif part == "shank":
             length = shank - robot.FOOT_RADIUS
-            body = _visual(f'<cylinder radius="{SHANK_RADIUS}" length="{length:.6g}"/>', "shank",
+            body = _visual(f'<cylinder radius="{robot.SHANK_RADIUS}" length="{length:.6g}"/>', "shank",
                            xyz=(0.0, 0.0, -length / 2))
         else:
             body = _visual(f'<sphere radius="{robot.FOOT_RADIUS}"/>', "foot")

@@ -37,7 +37,9 @@ def replay(
                                          "default: the name in the telemetry.")] = None,
     tolerance: Annotated[float, typer.Option(help="--check-policy: largest accepted |q_des| difference (rad).")] = 1e-4,
     plot: Annotated[Path | None, typer.Option(help="Write PNG plots into this folder.")] = None,
-    export_mcap: Annotated[Path | None, typer.Option(help="Write an MCAP file (JSON messages, JSON schemas).")] = None,
+    export_mcap: Annotated[Path | None, typer.Option(
+        help="Write an MCAP file: every LCM message as JSON, plus Foxglove's schemas (joint states, transforms, "
+        "events) for its 3D panel.")] = None,
     export_csv: Annotated[Path | None, typer.Option(help="Write one CSV per channel into this folder.")] = None,
     twin: Annotated[bool, typer.Option("--twin", help="Drive the twin with the logged commands; error per joint "
                                        "against the logged joint state.")] = False,

@@ -17,7 +17,9 @@ Rules: the torso value comes from the measured hip-to-hip distance through the t
 (``sim_twin/data/torso_mapping.json``) when it was measured, else from the spacer stack
 (``torso_without_spacers`` + the stack's thickness); a tibia value is the measured tube length
 (knee axis to foot-sphere centre; default: the catalogue's ``measured_m``) plus the catalogue's
-``tibia_mapping.offset_m``.  Without a catalogue every length is entered directly.
+``tibia_mapping.offset_m``; a measured tube more than 10 mm off its nominal is refused, more than
+5 mm off its listed ``measured_m`` reported (:func:`calibration.parts.check_measured`, the limits the
+evolution wizard applies too).  Without a catalogue every length is entered directly.
 """
 
 from __future__ import annotations
@@ -27,14 +29,15 @@ import time
 from pathlib import Path
 
 from calibration import WORK_DIR, read_json
+from calibration.parts import WARN_MEASURED_DEVIATION, check_measured
 from sim_twin.embodiment import Embodiment, EmbodimentError, load_torso_mapping
 
 FORMAT = "eat-deploy morphology record"
 VERSION = 1
 #: where records go by default, below the working directory (never the package)
 DEFAULT_DIR = WORK_DIR / "morphology"
-#: a measurement this far from the installed part's nominal value is reported [m]
-WARN_DEVIATION_M = 0.005
+#: a measurement this far from what the installed parts give is reported [m] (one limit: calibration.parts)
+WARN_DEVIATION_M = WARN_MEASURED_DEVIATION
 
 
 def load_catalogue_or_none(path: str | Path | None = None):
@@ -99,9 +102,9 @@ def build_record(*, catalogue=None, spacers: list[str] | None = None, front_tube
                 sources[f"{side}_tibia"] = "catalogue measured_m"
             else:
                 sources[f"{side}_tibia"] = "measured"
-                if abs(length - tube.measured_m) > WARN_DEVIATION_M:
-                    warnings.append(f"{side} tibia measured {length:.4f} m, tube {tube.id} is listed at "
-                                    f"{tube.measured_m:.4f} m")
+                warning = check_measured(tube, length, side)  # more than 10 mm off its nominal: refused
+                if warning:
+                    warnings.append(warning)
         elif length is None:
             raise ValueError(f"the {side} tibia is unknown: give the tube id or the measured length")
         else:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,8 +25,10 @@ from sim_twin.embodiment import FIELDS
 DEFAULT_CATALOGUE = DATA_DIR / "parts_catalogue.json"
 FORMAT = "eat-deploy parts catalogue"
 VERSION = 1
-#: a measured length further than this from nominal is almost certainly a typo [m]
+#: a measured length further than this from nominal is almost certainly a typo (or another part): refused [m]
 MAX_MEASURED_DEVIATION = 0.01
+#: a measured length further than this from the catalogue's ``measured_m`` is reported [m]
+WARN_MEASURED_DEVIATION = 0.005
 #: lengths are compared at this resolution [m] (0.1 mm)
 RESOLUTION = 1e-4
 SEARCH_KEYS = FIELDS
@@ -130,6 +133,28 @@ class Catalogue:
     def in_range(self, key: str, value: float) -> bool:
         lo, hi = self.search_ranges[key]
         return lo - RESOLUTION / 2 <= value <= hi + RESOLUTION / 2
+
+
+# --- what the operator types (evolve's wizard and calibrate morphology: one syntax, one set of limits) ---
+def parse_spacers(text: str) -> list[str]:
+    """Spacer ids as the build sheet writes them (``S40+S10``), or ``S40 S10``, ``S40,S10``; ``none``/empty: []."""
+    raw = str(text).strip()
+    if raw.lower() in ("", "none", "-", "0"):
+        return []
+    return [p for p in re.split(r"[+,\s]+", raw) if p]
+
+
+def check_measured(tube: Tube, length_m: float, side: str = "") -> str | None:
+    """Refuse a measured tube length more than 10 mm from its nominal (:class:`CatalogueError`); a warning
+    (else None) when it is more than 5 mm from the catalogue's ``measured_m``."""
+    where = f"{side} tube {tube.id}" if side else f"tube {tube.id}"
+    v = float(length_m)
+    if not v == v or abs(v - tube.nominal_m) > MAX_MEASURED_DEVIATION:
+        raise CatalogueError(f"{where}: {v:g} m is more than {MAX_MEASURED_DEVIATION * 1000:.0f} mm from its nominal "
+                             f"{tube.nominal_m:.3f} m: wrong tube, or not metres?")
+    if abs(v - tube.measured_m) > WARN_MEASURED_DEVIATION:
+        return f"{where}: measured {v:.4f} m, the catalogue lists {tube.measured_m:.4f} m"
+    return None
 
 
 # --- loading and validation --------------------------------------------------------------------

@@ -59,6 +59,34 @@ def test_morphology_refuses_unknown_parts_and_bad_shapes(tmp_path):
     assert not (tmp_path / "x.json").exists()
 
 
+def test_morphology_takes_the_build_sheets_notation_and_the_wizards_limits(tmp_path):
+    """``--spacers S10+S10+S10`` as the wizard's build sheet writes it; a tube length is refused more than 10 mm
+    off its nominal, here and in the wizard alike (one rule: calibration.parts.check_measured)."""
+    from calibration.parts import load_catalogue
+    from eat_deploy.evolve import inputs
+
+    out = tmp_path / "m.json"
+    base = ["calibrate", "morphology", "--front-tube", "T20", "--hind-tube", "T20", "--no-input", "--json"]
+    r = cli(*base, "--spacers", "S10+S10+S10", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    rec = json.loads(out.read_text())
+    assert rec["parts"]["torso_spacers"] == ["S10", "S10", "S10"] and rec["embodiment"] == [0.3, 0.2, 0.2]
+    tube = load_catalogue().tube("T20")
+    for length, ok in (("0.25", False), ("0.2101", False), ("0.209", True), ("0.1901", True), ("0.1899", False)):
+        out = tmp_path / f"m-{length}.json"
+        r = cli(*base, "--spacers", "none", "--front-tibia", length, "--out", str(out))
+        if ok:
+            assert r.exit_code == 0, r.output
+            assert json.loads(out.read_text())["warnings"] == [
+                f"front tube T20: measured {float(length):.4f} m, the catalogue lists 0.2000 m"]
+            assert inputs.parse_measured(length, tube, 0.2) == float(length)
+        else:
+            assert r.exit_code != 0 and "more than 10 mm from its nominal 0.200 m" in str(r.exception), length
+            assert not out.exists()
+            with pytest.raises(inputs.InputError, match="more than 10 mm from its nominal 0.200 m"):
+                inputs.parse_measured(length, tube, 0.2)
+
+
 # --- joint offsets -------------------------------------------------------------------------------------
 def write_pose_log(path: Path, q: np.ndarray, seconds: float = 2.0, noise: float = 0.001, moving_first: float = 0.5):
     import lcm

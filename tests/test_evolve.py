@@ -65,14 +65,27 @@ def test_parse_result():
 
 
 def test_parse_build_and_lengths():
+    from calibration.parts import load_catalogue
+
     assert inputs.parse_build_choice(" Y ") == "y" and inputs.parse_build_choice("undo") == "u"
-    with pytest.raises(inputs.InputError, match="not understood: 'yy'"):
+    with pytest.raises(inputs.InputError, match="not understood: 'yy'") as err:
         inputs.parse_build_choice("yy")
-    assert inputs.parse_measured("", 0.22, 0.22) == 0.22
-    assert inputs.parse_measured("0.2213", 0.22, 0.22) == 0.2213
+    assert "q (quit, resume later)" in str(err.value) and "((" not in str(err.value) and "))" not in str(err.value)
+    tube = load_catalogue().tube("T22")
+    assert inputs.parse_measured("", tube, 0.22) == 0.22
+    assert inputs.parse_measured("0.2213", tube, 0.22) == 0.2213
     with pytest.raises(inputs.InputError, match="more than 10 mm"):
-        inputs.parse_measured("221", 0.22, 0.22)
-    assert inputs.parse_spacers("S40+S10") == ["S40", "S10"] and inputs.parse_spacers("none") == []
+        inputs.parse_measured("221", tube, 0.22)
+    assert inputs.parse_choice("retry", inputs.RETRY_CHOICES) == "r" and inputs.parse_choice("no", inputs.PARTS_CHOICES)
+    # the result prompt offers only what parse_result takes: no bare 'm'
+    offered = inputs.RESULT_PROMPT.rstrip("> ").replace(" or ", ", ").split(", ")
+    assert offered[0].startswith("metres past the edge") and "m" not in offered
+    for word in offered[1:]:
+        if word != "f REASON":
+            inputs.parse_result(word)
+    inputs.parse_result("f REASON")
+    with pytest.raises(inputs.InputError, match="not a distance"):
+        inputs.parse_result("m")
 
 
 # --- session logic (no terminal) ------------------------------------------------------------------------
@@ -192,7 +205,7 @@ class _NaN(_Raises):
 def test_twin_trial_outcomes(zero_policy):
     from eat_deploy.policy.base import load_policy
 
-    spec = TrialSpec(max_seconds=0.5)
+    spec = TrialSpec(max_seconds=0.5, repeats=1)
     out = run_twin_trial(load_policy(zero_policy), PAPER_STOCK, spec)
     assert out.status == "done" and out.result_m == 0.0 and not out.walked_through and not out.fell
     assert out.seconds == pytest.approx(0.5)
@@ -264,7 +277,8 @@ def test_operator_session_with_typo_undo_kill_and_resume(tmp_path):
     child.sendline("")
     child.expect("measured hind tube")
     child.sendline("2")
-    child.expect("rejected: 2 m is more than 10 mm")
+    child.expect("rejected: tube T19: 2 m is more than 10 mm")
+    child.expect("measured hind tube")  # asked again (what was typed before the prompt is discarded)
     child.sendline("")
     child.expect("result of trial 4")
     child.sendline("f fell at the edge")
@@ -289,7 +303,7 @@ def test_operator_session_with_typo_undo_kill_and_resume(tmp_path):
 def test_twin_auto_killed_after_two_trials_then_resumed(tmp_path, zero_policy):
     d = tmp_path / "tw"
     args = ["--twin", "--auto", "--policy", str(zero_policy), "--session", str(d), "--iterations", "4",
-            "--seed", "0", "--max-seconds", "0.3"]
+            "--seed", "0", "--max-seconds", "0.3", "--repeats", "1"]
     proc = subprocess.Popen(CLI + args, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     while time.time() < deadline:
@@ -355,12 +369,15 @@ def test_wizard_hardware_launch_path_without_a_tty(tmp_path):
         morph, log = write_trial_files(session, build, index)
         assert json.loads(morph.read_text())["embodiment"] == build.embodiment.to_list()
         cmd = hardware_run_command(morph, log, session.config.controller, 15)
-        assert cmd[3:] == ["run", "--morphology", str(morph), "--log", str(log), "--json", "--policy", "eat",
-                           "--seconds", "15"]
-        fake = [sys.executable, "-c", "print('standing'); print('{\"distance_m\": 1.1, \"fell\": false}')"]
-        code, summary = launch_hardware_run(fake)
+        assert cmd[3:] == ["run", "--morphology", str(morph), "--log", str(log), "--json", "--allow-extrapolation",
+                           "--policy", "eat", "--seconds", "15"]
+        fake = [sys.executable, "-c", "import sys; print('standing', file=sys.stderr); "
+                "print('{\"distance_m\": 1.1, \"fell\": false, \"policy_steps\": 50}')"]
+        tail: list[str] = []
+        code, summary = launch_hardware_run(fake, stderr_tail=tail)
+        assert tail == ["standing\n"]
         launched.append(index)
-        return {**summary, "exit_code": code}
+        return {**summary, "exit_code": code, "log": str(log)}
 
     answers = iter(["m", "0.2301", "", "y", "r", "y", "1.7", "0.9"])
     console = Console(file=open(os.devnull, "w"), record=True, width=120)  # noqa: SIM115
@@ -371,16 +388,21 @@ def test_wizard_hardware_launch_path_without_a_tty(tmp_path):
     t = s.status()["trials"][0]
     assert t["result_m"] == 0.9 and t["parts"]["front_tube_measured_m"] == 0.2301
     assert t["run"]["distance_m"] == 1.1
-    assert [e["event"] for e in read_events(s.dir / JOURNAL_NAME)] == ["session", "build", "rerun", "result",
-                                                                         "finish"]
+    trial_dir = s.dir / "trials" / "001"
+    assert sorted(f.name for f in trial_dir.glob("run-*.lcm")) == ["run-1.lcm", "run-2.lcm"]  # r keeps the first
+    assert t["run"]["log"] == str(trial_dir / "run-2.lcm")  # the trial's attempt
+    assert [a["log"] for a in t["attempts"]] == [str(trial_dir / "run-1.lcm"), str(trial_dir / "run-2.lcm")]
+    events = read_events(s.dir / JOURNAL_NAME)
+    assert [e["event"] for e in events] == ["session", "build", "rerun", "result", "finish"]
+    assert "run-1.lcm" in events[2]["reason"]
 
 
 def test_trial_command_json(zero_policy):
     out = subprocess.run(CLI + ["trial", "--policy", str(zero_policy), "--step-height", "0.05,0.1",
-                                "--max-seconds", "0.2", "--json"], capture_output=True, text=True, timeout=120,
-                         env=_env(), cwd=ROOT)
+                                "--max-seconds", "0.2", "--repeats", "1", "--json"], capture_output=True, text=True,
+                         timeout=120, env=_env(), cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    rows = [r for r in map(json.loads, out.stdout.splitlines()) if "summary" not in r]
     assert [(r["step_height"], r["status"], r["result_m"]) for r in rows] == [(0.05, "done", 0.0), (0.1, "done", 0.0)]
     assert rows[0]["embodiment"] == [0.3, 0.2, 0.2]
 
@@ -441,9 +463,13 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
     twin = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "twin", "--embodiment", "0.32,0.23,0.24",
                              "--seconds", "120", "--quiet", "--rt-priority", "10"], env=env, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    guard = subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "guard", "--no-gamepad", "--seconds", "120",
-                              "--rt-priority", "10"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
+
+    def start_guard():
+        return subprocess.Popen([sys.executable, "-m", "eat_deploy.cli", "guard", "--no-gamepad", "--seconds", "120",
+                                 "--rt-priority", "10"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+
+    guard = start_guard()
     try:
         wait_for_twin_state(netns_url, twin)
         child = pexpect.spawn(CLI[0], CLI[1:] + ["--session", str(d), "--iterations", "1", "--seed", "0",
@@ -451,13 +477,19 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
                               encoding="utf-8", dimensions=(40, 120), env=env, cwd=str(ROOT), timeout=90)
         child.expect(BUILD)  # seed 0 suggests (0.32, 0.23, 0.24) first, the twin's shape
         child.sendline("y")
-        for attempt in range(2):
+        for attempt in range(3):
             child.expect("start eat-deploy run")
             child.sendline("y")
-            if child.expect(["press Enter", "result of trial 1"]) == 0:
+            if child.expect(["press Enter", "r retry"]) == 0:
                 break
-            # `run` stopped before standing: only a VM stall (stale state) earns the one re-run
-            assert attempt == 0 and "stale state" in child.before, child.before
+            # `run` stopped before its policy started (not a trial): only a VM stall earns a retry (run's stale
+            # state, or the guard's stop on it: a guard that took over damps until it is restarted, as on the robot)
+            assert attempt < 2 and ("stale" in child.before or "guard" in child.before), child.before
+            if "guard" in child.before:
+                guard.terminate()
+                guard.wait(30)
+                guard = start_guard()
+                time.sleep(2)
             child.sendline("r")
         child.sendline("")
         child.expect(r"eat-deploy run: exit 0, odometry distance")
@@ -474,4 +506,153 @@ def test_hardware_wizard_starts_eat_deploy_run_against_the_twin(tmp_path, netns_
     assert t["embodiment"] == [0.32, 0.23, 0.24] and t["result_m"] == 0.61
     assert t["run"]["exit_code"] == 0 and t["run"]["embodiment"] == [0.32, 0.23, 0.24]
     assert json.loads((d / "trials" / "001" / "morphology.json").read_text())["parts"]["FR"] == "T23"
-    assert (d / "trials" / "001" / "run.lcm").stat().st_size > 0
+    assert Path(t["run"]["log"]).parent == d / "trials" / "001" and Path(t["run"]["log"]).stat().st_size > 0
+
+
+# --- the operator's terminal: each fix tried as an operator would ------------------------------------------------
+def _flat(child) -> str:
+    return " ".join((child.before or "").split())
+
+
+def _wrapped(text: str) -> str:
+    """A pattern for ``text`` as the terminal shows it: wrapped at any space."""
+    import re
+
+    return r"\s+".join(re.escape(word) for word in text.split())
+
+
+@pytest.mark.timeout(300)
+def test_operator_undo_other_parts_result_prompt_and_ctrl_c(tmp_path):
+    """On a real terminal: 'u' before any result is refused and asked again; 'e' shows the other parts' build sheet
+    and asks before the trial ('n' goes back, 'y' starts it); the result prompt offers only what it takes; Ctrl-C
+    prints the resume hint that 'q' prints and exits 130, and the resume returns to the open build."""
+    import pexpect
+
+    d = tmp_path / "op"
+    args = ["--session", str(d), "--iterations", "2", "--seed", "0", "--policy", "eat"]
+    child = _spawn(args)
+    child.expect(BUILD)
+    child.sendline("u")
+    child.expect("rejected: nothing to undo: no trial has a result yet")
+    child.expect(BUILD)
+    child.sendline("e")
+    child.expect("parts fitted")
+    child.sendline("T15 T20 S10+S10+S10")
+    child.expect(_wrapped("these parts? y start the trial / e enter again / n back to the suggestion >"))
+    sheet = _flat(child)
+    assert "T15" in sheet and "0.300, 0.150, 0.200" in sheet
+    assert "outside eat's training range (front_tibia 0.150 not in [0.200, 0.300])" in sheet
+    assert "Start eat-deploy run with --allow-extrapolation" in sheet
+    child.sendline("n")  # back to the suggestion: nothing is built yet
+    child.expect(BUILD)
+    assert "0.320, 0.230, 0.240" in _flat(child)
+    assert [e["event"] for e in read_events(d / JOURNAL_NAME)] == ["session"]
+    child.sendline("e")
+    child.expect("parts fitted")
+    child.sendline("T15 T20 S10+S10+S10")
+    child.expect("these parts")
+    child.sendline("e")  # a typo noticed on the sheet: enter them again
+    child.expect("parts fitted")
+    child.sendline("T15 T19 S10+S10+S10")
+    child.expect("these parts")
+    child.sendline("y")
+    child.expect(_wrapped("result of trial 1: metres past the edge (e.g. 0.42), w, f REASON, r, s or q >"))
+    child.sendintr()
+    child.expect("interrupted: everything so far is saved in")
+    child.expect(_wrapped("run the same command to resume"))
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 130
+    s = Session(d, readonly=True)
+    assert s.pending is not None and s.pending.build.parts()["FR"] == "T15" and s.pending.build.parts()["HR"] == "T19"
+    assert not s.trials
+
+    child = _spawn(args)
+    child.expect("trial 1 was built")
+    child.expect("result of trial 1")
+    child.sendline("q")
+    child.expect("quit: everything so far is saved in")  # the same hint as Ctrl-C's
+    child.expect(_wrapped("run the same command to resume"))
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 0
+
+
+@pytest.mark.timeout(300)
+def test_keys_typed_while_a_trial_runs_answer_nothing(tmp_path, zero_policy):
+    """A 'q' (and Enter) typed while the twin trial runs is discarded before the next prompt: that prompt waits for
+    a key typed after it is shown."""
+    import pexpect
+
+    d = tmp_path / "tw"
+    child = _spawn(["--twin", "--policy", str(zero_policy), "--session", str(d), "--iterations", "3", "--seed", "0",
+                    "--max-seconds", "10", "--repeats", "1"])
+    twin_prompt = "Run it in the twin\\?"
+    child.expect(twin_prompt)
+    child.sendline("y")
+    child.expect("trial 1: twin running")
+    child.sendline("q")  # typed during the trial
+    child.expect("trial 1: 0.00 m past the edge")
+    child.expect(twin_prompt)
+    assert child.expect(["quit:", "rejected", pexpect.TIMEOUT], timeout=2) == 2  # the stray key answered nothing
+    child.sendline("q")
+    child.expect("quit: everything so far is saved")
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 0
+    assert [e["event"] for e in read_events(d / JOURNAL_NAME)] == ["session", "build", "result"]
+
+
+def _attempt_prompts(child, n: int) -> None:
+    child.expect(BUILD)
+    child.sendline("y")
+    for k in range(n):
+        child.expect("start eat-deploy run for this build now")
+        child.sendline("y")
+        child.expect(_wrapped("r retry / s skip (discard this build) / q quit >"))
+        if k < n - 1:
+            child.sendline("r")
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("why", ["usage error", "refused"])
+def test_a_run_that_does_not_start_is_not_a_trial(tmp_path, why):
+    """run stops before its policy starts: a usage error (exit 2: a policy that does not exist), or a refusal
+    (exit 3: no robot state, here memq:// where nothing publishes). The wizard says why, with run's exit code, and
+    offers retry or skip; each attempt keeps its log; nothing reaches the journal as a result, nor the optimiser."""
+    import pexpect
+    from wizard_driver import wizard_argv
+
+    d = tmp_path / "hw"
+    evolve_args = ["--session", str(d), "--iterations", "2", "--seed", "0", "--launch-run", "--run-seconds", "2"]
+    if why == "usage error":
+        argv = [*CLI, *evolve_args, "--policy", "no-such-policy"]
+        expected = "error: no policy named or at 'no-such-policy'"
+        code = 2
+    else:
+        argv = wizard_argv(["--no-guard", "--yes", "--lcm-url", "memq://", "--wait-timeout", "0.3",
+                            "--rt-priority", "0"], [*evolve_args, "--policy", "eat"])
+        expected = "no fresh state within 0.3 s"
+        code = 3
+    child = pexpect.spawn(argv[0], argv[1:], encoding="utf-8", dimensions=(40, 200), env=_env(), cwd=str(ROOT),
+                          timeout=90)
+    first = Session(tmp_path / "probe", SessionConfig(seed=0, iterations=2)).suggest()[1]
+    _attempt_prompts(child, 2)  # a retry, refused again
+    said = _flat(child)
+    assert f"eat-deploy run did not start trial 1: {expected}" in said and f"(exit {code})" in said
+    assert "this is not a trial, nothing is recorded" in said and "type the distance" not in said
+    child.sendline("s")
+    child.expect("discarded the build of trial 1")
+    child.expect(BUILD)  # the optimiser's next build, for trial 1 again
+    assert "Trial 1: build sheet" in _flat(child)
+    child.sendline("q")
+    child.expect(pexpect.EOF)
+    child.close()
+    assert child.exitstatus == 0
+    events = read_events(d / JOURNAL_NAME)
+    assert [e["event"] for e in events] == ["session", "build", "rerun", "discard"]
+    assert f"(exit {code})" in events[2]["reason"] and expected in events[3]["reason"]
+    s = Session(d, readonly=True)
+    assert s.trials == [] and s.pending is None and s.skipped[0]["x"] == list(first)
+    assert s._load_opt().Xi == []  # the optimiser learnt nothing
+    assert sorted(f.name for f in (d / "trials" / "001").glob("run-*.lcm")) == ["run-1.lcm", "run-2.lcm"]

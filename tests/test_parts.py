@@ -9,7 +9,14 @@ import sys
 
 import pytest
 
-from calibration.parts import DEFAULT_CATALOGUE, CatalogueError, load_catalogue, parse_catalogue
+from calibration.parts import (
+    DEFAULT_CATALOGUE,
+    CatalogueError,
+    check_measured,
+    load_catalogue,
+    parse_catalogue,
+    parse_spacers,
+)
 from eat_deploy.evolve.optimizer import SearchSpace
 
 
@@ -109,3 +116,18 @@ def test_cli_reports_a_bad_catalogue_in_one_line(tmp_path, raw):
     assert "cat.json: tibia_tubes[2].measured_m: 17.0 m is more than 10 mm from nominal" in p.stderr
     assert "Traceback" not in p.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_the_operators_notation_and_limits():
+    """One parser for a spacer stack (the build sheet's S40+S10 and the usual separators) and one 10 mm rule."""
+    for text in ("S40+S10", "S40 S10", "S40,S10", " S40 + S10 "):
+        assert parse_spacers(text) == ["S40", "S10"]
+    assert parse_spacers("none") == [] and parse_spacers("") == []
+    cat = load_catalogue()
+    assert cat.stack(parse_spacers("S10+S10+S10")).torso == 0.3
+    tube = cat.tube("T22")
+    assert check_measured(tube, 0.2203) is None
+    assert "catalogue lists 0.2200" in check_measured(tube, 0.2265, "front")
+    for bad in (0.2301, 0.2099, 220.0, float("nan")):
+        with pytest.raises(CatalogueError, match="more than 10 mm"):
+            check_measured(tube, bad)

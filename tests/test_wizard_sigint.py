@@ -1,4 +1,5 @@
-"""Ctrl-C in the evolution wizard while it runs ``eat-deploy run``: run's own soft stop, then the wizard saves, 130.
+"""The evolution wizard's ``eat-deploy run`` against the twin: Ctrl-C (run's own soft stop, then the wizard saves,
+130) and EAT on a suggestion with a 0.15 m tibia (driven, not refused).
 
 The real wizard (``eat-deploy evolve --hardware --launch-run``) against a realtime twin over udpm; the only
 change is that the run command it builds also gets ``--no-guard --yes`` and the namespace's URL (a twin,
@@ -17,16 +18,18 @@ import sys
 import termios
 import threading
 import time
+from pathlib import Path
 
 import lcm
 import pytest
 from conftest import NETNS_URL
 from sessions import interrupt_and_wait, wait_for_twin_state
 from wire import Wire
+from wizard_driver import wizard_argv
 
 from eat_deploy.control import safety
 from eat_deploy.evolve.journal import JOURNAL_NAME, read_events
-from eat_deploy.evolve.session import Session
+from eat_deploy.evolve.session import Session, SessionConfig
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.replay.reader import scan_log
 from lcm_types import eat_twin_control_t
@@ -35,16 +38,10 @@ from sim_twin.server import TwinControl
 
 URL = NETNS_URL
 pytestmark = pytest.mark.netns
-#: the wizard's CLI, with extra arguments for the run command it builds (before ``--``)
-DRIVER = ("import sys\n"
-          "from eat_deploy.evolve import trial\n"
-          "cut = sys.argv.index('--')\n"
-          "extra, sys.argv = sys.argv[1:cut], ['eat-deploy', *sys.argv[cut + 1:]]\n"
-          "built = trial.hardware_run_command\n"
-          "trial.hardware_run_command = lambda *a, **k: built(*a, **k) + extra\n"
-          "from eat_deploy.cli import main\n"
-          "main()\n")
-RUN_ARGS = ["--no-guard", "--yes", "--lcm-url", URL, "--allow-extrapolation", "--rt-priority", "20"]
+#: what the run command the wizard builds also gets here (it passes --allow-extrapolation itself)
+RUN_ARGS = ["--no-guard", "--yes", "--lcm-url", URL, "--rt-priority", "20"]
+#: the wizard's prompts before run starts, each answered y once it is shown (typed earlier, it would be discarded)
+BUILT, START = "Build it, then:", "start eat-deploy run"
 
 
 def _env() -> dict:
@@ -59,9 +56,10 @@ def _policy() -> str:
     return next((n for n in ("eat", "ppo-single") if n in bundled_names()), "stand")
 
 
-def _wizard_args(session) -> list[str]:
-    return [sys.executable, "-c", DRIVER, *RUN_ARGS, "--", "evolve", "--session", str(session), "--hardware",
-            "--launch-run", "--policy", _policy(), "--run-seconds", "30", "--iterations", "1"]
+def _wizard_args(session, policy: str | None = None, seconds: float = 30, seed: int = 0) -> list[str]:
+    return wizard_argv(RUN_ARGS, ["--session", str(session), "--hardware", "--launch-run", "--policy",
+                                  policy or _policy(), "--run-seconds", f"{seconds:g}", "--iterations", "1",
+                                  "--seed", str(seed)])
 
 
 def _reset() -> None:
@@ -86,25 +84,45 @@ def twin():
 class Wizard:
     """The wizard process and what its terminal (a pty) or its pipes show."""
 
-    def __init__(self, session, tty: bool) -> None:
+    def __init__(self, session, tty: bool, args: list[str] | None = None) -> None:
         self.session, self.tty, self._out = session, tty, []
+        args = args or _wizard_args(session)
         if tty:
             master, slave = os.openpty()
-            self.proc = subprocess.Popen(_wizard_args(session), stdin=slave, stdout=slave, stderr=slave, env=_env(),
+            self.proc = subprocess.Popen(args, stdin=slave, stdout=slave, stderr=slave, env=_env(),
                                          start_new_session=True, preexec_fn=_controlling_terminal)
             os.close(slave)
             self.terminal = master
             self._readers = [threading.Thread(target=self._read_fd, args=(master,), daemon=True)]
-            os.write(master, b"y\ny\n")  # built as shown; start eat-deploy run
         else:
-            self.proc = subprocess.Popen(_wizard_args(session), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          stderr=subprocess.PIPE, env=_env())
             self._readers = [threading.Thread(target=self._read_fd, args=(f.fileno(),), daemon=True)
                              for f in (self.proc.stdout, self.proc.stderr)]
-            self.proc.stdin.write(b"y\ny\n")
-            self.proc.stdin.flush()
         for r in self._readers:
             r.start()
+        for prompt in (BUILT, START):  # built as shown; start eat-deploy run
+            self.answer(prompt, "y")
+
+    def answer(self, prompt: str, line: str, timeout: float = 60) -> None:
+        """Type ``line`` once ``prompt`` is shown one more time than so far answered (an operator reads first)."""
+        seen = getattr(self, "_answered", {})
+        self._answered = seen
+        n = seen.get(prompt, 0) + 1
+        end = time.monotonic() + timeout
+        while self.text().count(prompt) < n:
+            assert time.monotonic() < end and self.proc.poll() is None, f"no {prompt!r}: {self.text()}"
+            time.sleep(0.02)
+        seen[prompt] = n
+        time.sleep(0.1)  # the prompt is written just before input() reads
+        self.type(line + "\n")
+
+    def type(self, data: str) -> None:
+        if self.tty:
+            os.write(self.terminal, data.encode())
+        else:
+            self.proc.stdin.write(data.encode())
+            self.proc.stdin.flush()
 
     def _read_fd(self, fd: int) -> None:
         while True:
@@ -161,7 +179,7 @@ def _check_the_stop(w: Wizard, wire: Wire, t_signal: float) -> None:
     damped last, by its log (send times) and on the wire; the wizard journalled the open trial, which a resume
     returns to."""
     sent = [(e.timestamp / 1e6, float(decode_leg_control_command(e.data)["kp_joint"].max()))
-            for e in scan_log(w.session / "trials" / "001" / "run.lcm").events if e.channel == "spi_debug_cmd"]
+            for e in scan_log(w.session / "trials" / "001" / "run-1.lcm").events if e.channel == "spi_debug_cmd"]
     assert sum(kp == safety.POLICY_KP for t, kp in sent if t < t_signal) >= 10  # walking
     after = [kp for t, kp in sent if t > t_signal + 0.1]
     assert after and safety.POLICY_KP not in after, "a walking command after the interrupt"
@@ -194,3 +212,73 @@ def test_ctrl_c_reaches_run_once_run_soft_stops_then_the_wizard_saves_and_exits_
     assert "eat-deploy run: interrupted, exit 130 after its soft stop" in text
     assert "interrupted: everything so far is saved in" in text
     _check_the_stop(w, wire, t_signal)
+
+
+def _first_suggestion_with_a_short_tibia(tmp_path) -> tuple[int, list[float]]:
+    """(seed, shape): the first optimiser seed whose first suggestion has a 0.15 m tibia (the box's lower edge,
+    5 cm under eat's training range)."""
+    for seed in range(60):
+        b, _, _ = Session(tmp_path / "probe" / str(seed), SessionConfig(mode="hardware", seed=seed)).suggest()
+        if min(b.embodiment.front_tibia, b.embodiment.hind_tibia) < 0.15 + 1e-9:
+            return seed, b.embodiment.to_list()
+    raise AssertionError("no seed in 0..59 suggests a 0.15 m tibia first")
+
+
+def _set_twin_shape(shape) -> None:
+    lc = lcm.LCM(URL)
+    for code in (TwinControl.SET_EMBODIMENT, TwinControl.RESET):
+        m = eat_twin_control_t()
+        m.command = code
+        m.embodiment = [float(v) for v in shape]
+        lc.publish("eat_twin_control", m.encode())
+        time.sleep(0.3)
+
+
+def test_eat_is_driven_on_a_suggestion_with_a_015_m_tibia(twin, tmp_path):
+    """Every suggestion in the search box runs with EAT: the wizard starts run with --allow-extrapolation (the test
+    adds no such option), run warns once and drives the robot; the result records the attempt's log."""
+    from eat_deploy.control.setup import default_embodiment
+    from eat_deploy.policy.base import bundled_names
+
+    if "eat" not in bundled_names():
+        pytest.skip("needs the bundled eat policy")
+    seed, shape = _first_suggestion_with_a_short_tibia(tmp_path)
+    _set_twin_shape(shape)
+    wire, w = Wire(URL), None
+    try:
+        w = Wizard(tmp_path / "s", tty=True, args=_wizard_args(tmp_path / "s", policy="eat", seconds=2, seed=seed))
+        for attempt in range(3):
+            end = time.monotonic() + 90
+            while "result of trial 1" not in w.text() and w.text().count("r retry") <= attempt:
+                assert time.monotonic() < end, w.text()
+                assert w.proc.poll() is None, w.text()
+                time.sleep(0.05)
+            if "result of trial 1" in w.text():
+                break
+            # run stopped before the policy started: only a VM stall (stale state) earns the one retry
+            assert attempt < 2 and ("stale" in w.text() or "the guard stopped" in w.text()), w.text()
+            w.answer("r retry", "r")
+            w.answer(START, "y")
+        w.answer("result of trial 1", "0.4")
+        code = w.finish()
+    finally:
+        wire.close()
+        if w is not None and w.proc.poll() is None:  # a failed check above: no wizard (or its run) left behind
+            os.killpg(w.proc.pid, signal.SIGKILL)
+            w.finish()
+        _set_twin_shape(default_embodiment().to_list())
+    text = " ".join(w.text().split())
+    assert code == 0, text
+    assert "outside eat's training range" in text and "not in [0.200, 0.300]" in text  # the build sheet says so
+    assert "refused" not in text and "did not start" not in text
+    t = Session(w.session, readonly=True).status()["trials"][0]
+    run = t["run"]
+    assert t["embodiment"] == shape and run["embodiment"] == shape and run["policy"] == "eat"
+    # driven (whatever stopped it: the 2 s, or a fall at this shape is a trial too)
+    assert run["policy_steps"] >= 50 and run["commands_sent"] >= 50, run
+    assert isinstance(run["distance_m"], float) and run["distance_m"] > 0.0 and t["result_m"] == 0.4
+    log = w.session / "trials" / "001" / Path(run["log"]).name
+    sent = [decode_leg_control_command(e.data)["kp_joint"].max() for e in scan_log(log).events
+            if e.channel == "spi_debug_cmd"]
+    assert sum(kp == safety.POLICY_KP for kp in sent) >= 50  # the policy's commands, in the trial's own log
+    assert sum(kp == safety.POLICY_KP for kp in wire.kp()) >= 50  # and on the robot's side of the wire

@@ -51,7 +51,8 @@ def _floats_or_none(text: str) -> float | None:
 
 @calibrate_app.command("morphology")
 def morphology(
-    spacers: Annotated[str | None, typer.Option(help="Torso spacers fitted, ids separated by commas, or 'none'.")]
+    spacers: Annotated[str | None, typer.Option(
+        help="Torso spacers fitted as on the build sheet (S10+S10+S10; spaces or commas work too), or 'none'.")]
     = None,
     front_tube: Annotated[str | None, typer.Option(help="Front tibia tube id (parts catalogue).")] = None,
     hind_tube: Annotated[str | None, typer.Option(help="Hind tibia tube id (parts catalogue).")] = None,
@@ -72,6 +73,7 @@ def morphology(
 ) -> None:
     """Record what is installed (parts, measured lengths) and the embodiment it gives."""
     from calibration.morphology import build_record, default_path, load_catalogue_or_none, write_record
+    from calibration.parts import parse_spacers
 
     out = check_writable(out or default_path(), "morphology record")
     check_text(catalogue, "parts catalogue")
@@ -87,11 +89,9 @@ def morphology(
     if cat is not None:
         if spacers is None and ask and hip_to_hip is None and torso is None:
             have = ", ".join(f"{s.id} ({s.thickness_m * 100:g} cm, {s.count} pieces)" for s in cat.spacers)
-            spacers = typer.prompt(f"torso spacers fitted [{have}], ids separated by commas or 'none'",
-                                   default="none")
+            spacers = typer.prompt(f"torso spacers fitted [{have}], e.g. S10+S10+S10, or 'none'", default="none")
         if spacers is not None:
-            spacer_ids = [] if spacers.strip().lower() in ("", "none", "-") else \
-                [s.strip() for s in spacers.split(",") if s.strip()]
+            spacer_ids = parse_spacers(spacers)
         if hip_to_hip is None and torso is None and ask:
             hip_to_hip = _floats_or_none(typer.prompt("measured hip-to-hip distance (m) (Enter: from the spacer "
                                                       "stack)", default="", show_default=False))

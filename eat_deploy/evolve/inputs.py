@@ -9,16 +9,23 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from calibration.parts import MAX_MEASURED_DEVIATION
+from calibration.parts import CatalogueError, Tube, check_measured
 
 BUILD_CHOICES = {
     "y": "built as shown", "m": "built as shown, enter measured tube lengths", "e": "other parts fitted: enter them",
-    "s": "skip this suggestion", "u": "undo the last trial", "q": "quit (resume later)",
+    "s": "skip this suggestion", "u": "undo the last trial", "q": "quit, resume later",
 }
+#: after the other parts are entered, before the trial
+PARTS_CHOICES = {"y": "these parts are fitted: start the trial", "e": "enter the parts again",
+                 "n": "back to the suggested build"}
+#: after ``eat-deploy run`` did not start the trial
+RETRY_CHOICES = {"r": "retry eat-deploy run", "s": "skip: discard this build", "q": "quit, resume later"}
 RESULT_HELP = ("distance past the edge in metres (e.g. 0.42), 'w' walked through (the cap), 'f REASON' failed, "
                "'r' re-run, 's' skip (discard this build), 'q' quit")
-_ALIASES = {"yes": "y", "measured": "m", "measure": "m", "edit": "e", "skip": "s", "undo": "u", "quit": "q",
-            "exit": "q"}
+#: what the result prompt offers, after "result of trial N"
+RESULT_PROMPT = "metres past the edge (e.g. 0.42), w, f REASON, r, s or q > "
+_ALIASES = {"yes": "y", "no": "n", "retry": "r", "measured": "m", "measure": "m", "edit": "e", "skip": "s",
+            "undo": "u", "quit": "q", "exit": "q"}
 _NUM = re.compile(r"^\s*([+-]?(?:\d+(?:\.\d*)?|\.\d+))\s*(m)?\s*$", re.IGNORECASE)
 
 
@@ -34,13 +41,18 @@ class ResultInput:
     reason: str | None = None
 
 
-def parse_build_choice(text: str) -> str:
+def parse_choice(text: str, choices: dict[str, str]) -> str:
+    """One of ``choices``' keys (or a word for it: ``yes``, ``skip``, ``quit``...)."""
     t = text.strip().lower()
     t = _ALIASES.get(t, t)
-    if t in BUILD_CHOICES:
+    if t in choices:
         return t
     raise InputError(f"not understood: {text.strip()!r}; type one of " + ", ".join(
-        f"{k} ({v})" for k, v in BUILD_CHOICES.items()))
+        f"{k} ({v})" for k, v in choices.items()))
+
+
+def parse_build_choice(text: str) -> str:
+    return parse_choice(text, BUILD_CHOICES)
 
 
 def parse_result(text: str, cap_m: float = 1.5) -> ResultInput:
@@ -79,27 +91,22 @@ def parse_result(text: str, cap_m: float = 1.5) -> ResultInput:
     return ResultInput("done", round(v, 4))
 
 
-def parse_measured(text: str, nominal_m: float, default_m: float) -> float:
-    """A measured tube length [m]; Enter keeps ``default_m``; must be within 10 mm of nominal."""
+def parse_measured(text: str, tube: Tube, default_m: float) -> float:
+    """A measured tube length [m]; Enter keeps ``default_m``; refused more than 10 mm from the tube's nominal
+    (:func:`calibration.parts.check_measured`, as ``calibrate morphology``)."""
     raw = text.strip()
     if not raw:
         return default_m
     n = _NUM.match(raw)
     if not n:
-        raise InputError(f"not a length: {raw!r}; type metres, e.g. {nominal_m:.3f}, or Enter for {default_m:.3f}")
+        raise InputError(f"not a length: {raw!r}; type metres, e.g. {tube.nominal_m:.3f}, or Enter for "
+                         f"{default_m:.3f}")
     v = float(n.group(1))
-    if abs(v - nominal_m) > MAX_MEASURED_DEVIATION:
-        raise InputError(f"{v:g} m is more than {MAX_MEASURED_DEVIATION * 1000:.0f} mm from the tube's nominal "
-                         f"{nominal_m:.3f} m: wrong tube, or not metres?")
+    try:
+        check_measured(tube, v)
+    except CatalogueError as exc:
+        raise InputError(str(exc)) from None
     return round(v, 5)
-
-
-def parse_spacers(text: str) -> list[str]:
-    """``S40+S10``, ``S40 S10``, ``S40,S10`` or ``none``/empty."""
-    raw = text.strip()
-    if raw.lower() in ("", "none", "-", "0"):
-        return []
-    return [p for p in re.split(r"[+,\s]+", raw) if p]
 
 
 def parse_yes_no(text: str, default: bool | None = None) -> bool:

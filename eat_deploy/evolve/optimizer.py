@@ -99,6 +99,15 @@ class SearchSpace:
     def n_points(self) -> int:
         return len(self.feasible.points)
 
+    def sample(self, n: int, seed: int = 0) -> list[Build]:
+        """``n`` distinct buildable bodies drawn uniformly (seeded): what "random bodies in the box" means."""
+        import random
+
+        points = sorted(self.feasible.points)
+        if not 1 <= n <= len(points):
+            raise CatalogueError(f"--random must be in 1..{len(points)} (the buildable bodies in the search box)")
+        return [self.build(x) for x in random.Random(seed).sample(points, n)]
+
     def dimensions(self):
         from skopt.space import Integer
 

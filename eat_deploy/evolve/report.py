@@ -40,6 +40,27 @@ def trials_table(status: dict, title: str | None = None) -> Table:
     return table
 
 
+def cap_summary(rows: list[dict], first_is_stock: bool = False) -> list[dict]:
+    """Per step height of ``evolve trial`` rows: how many bodies walk through, their mean score.
+
+    With ``first_is_stock`` the first body is the stock shape, reported apart and not counted:
+    "the stock shape fails and at most N % of random bodies reach the cap" is how the task is chosen.
+    """
+    out = []
+    for h in dict.fromkeys(r["step_height"] for r in rows):
+        at = [r for r in rows if r["step_height"] == h]
+        stock, bodies = (at[0], at[1:]) if first_is_stock else (None, at)
+        scores = [r["result_m"] or 0.0 for r in bodies]
+        through = sum(1 for r in bodies if r["status"] == "done" and r["walked_through"])
+        s = {"step_height": h, "bodies": len(bodies), "walked_through": through,
+             "fraction": round(through / len(bodies), 4) if bodies else 0.0,
+             "mean_m": round(sum(scores) / len(scores), 4) if scores else 0.0}
+        if stock is not None:
+            s.update(stock_m=stock["result_m"], stock_walked_through=bool(stock["walked_through"]))
+        out.append(s)
+    return out
+
+
 def best_line(status: dict) -> str:
     b = status.get("best")
     n = sum(1 for t in status["trials"] if t["status"] in ("done", "failed"))

@@ -41,18 +41,23 @@ def twin_runner(policy_name: str, trial: dict):
 
 
 def hardware_launcher(run_seconds: float | None):
-    """``(session, build, index) -> info``: start ``eat-deploy run`` on the built robot, with its files."""
-    from eat_deploy.evolve.trial import hardware_run_command, launch_hardware_run
+    """``(session, build, index) -> info``: start ``eat-deploy run`` on the built robot, with its files (each
+    attempt its own log); ``info`` is run's JSON summary with ``exit_code``, ``log``, ``morphology`` and, when
+    run printed no summary, ``error_line`` (its last word on stderr)."""
+    from eat_deploy.evolve.trial import error_line, hardware_run_command, launch_hardware_run
     from eat_deploy.evolve.wizard import write_trial_files
 
     def launch(session, build, index) -> dict:
         morph, log = write_trial_files(session, build, index)
         cmd = hardware_run_command(morph, log, session.config.controller, run_seconds)
-        code, summary = launch_hardware_run(cmd)
+        tail: list[str] = []
+        code, summary = launch_hardware_run(cmd, stderr_tail=tail)
         info = dict(summary or {})
         info.setdefault("exit_code", code)
         info["log"] = str(log)
         info["morphology"] = str(morph)
+        if summary is None:
+            info["error_line"] = error_line("".join(tail))
         return info
 
     return launch

@@ -4,7 +4,7 @@ Definition (docs/evolution.md, after the EAT paper's protocol):
 
 * terrain ``Terrain("step", step_height, step_distance=start_before_edge_m)``: the robot starts
   standing in the default pose with its trunk centre at x = 0, the edge ``start_before_edge_m``
-  (0.5 m) ahead; beyond the edge the ground is ``step_height`` (0.10 m) lower;
+  (0.5 m) ahead; beyond the edge the ground is ``step_height`` (0.13 m) lower;
 * the fixed policy gets the trial's embodiment (``policy.reset([e])``) and walks from the first
   control step at 50 Hz with the fixed forward command, PD kp 20 / kd 0.5 on the twin's
   actuation law, through the robot's own policy step (``eat_deploy.control.policy_step``: the
@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_twin.embodiment import Embodiment
+from sim_twin.embodiment import Embodiment, EmbodimentBox
 
 CAP_M = 1.5
 POLICY_DT = 0.02
@@ -41,12 +43,16 @@ POLICY_DT = 0.02
 
 @dataclass(frozen=True)
 class TrialSpec:
-    step_height: float = 0.10
+    """The evolution task.  The defaults separate controllers (docs/evolution.md, "Choosing the task"):
+    at 13 cm and 3 episodes per trial the stock shape fails with every bundled policy, and 13 % of
+    random bodies in the search box reach the cap with ``eat``."""
+
+    step_height: float = 0.13
     start_before_edge_m: float = 0.5
     cap_m: float = CAP_M
     max_seconds: float = 12.0
     seed: int = 0
-    repeats: int = 1
+    repeats: int = 3
     start_spread_m: float = 0.15
 
     def __post_init__(self) -> None:
@@ -147,13 +153,76 @@ def run_episode(policy, embodiment: Embodiment, spec: TrialSpec, start_before_ed
 def hardware_run_command(morphology: Path, log: Path, controller: str | None, seconds: float | None) -> list[str]:
     """The ``eat-deploy run`` command line for one hardware trial (the operator still types the result).
 
-    Through the guard (no ``--no-guard``): on the robot the operator starts ``eat-deploy guard`` first."""
-    cmd = [sys.executable, "-m", "eat_deploy.cli", "run", "--morphology", str(morphology), "--log", str(log), "--json"]
+    Through the guard (no ``--no-guard``): on the robot the operator starts ``eat-deploy guard`` first.
+    With ``--allow-extrapolation``: the search box is the operator's choice (the catalogue's
+    ``search_ranges``), so every suggestion in it runs; the build sheet says when one is outside the
+    policy's training range (:func:`training_range`) and ``run`` warns once."""
+    cmd = [sys.executable, "-m", "eat_deploy.cli", "run", "--morphology", str(morphology), "--log", str(log), "--json",
+           "--allow-extrapolation"]
     if controller:
         cmd += ["--policy", controller]
     if seconds:
         cmd += ["--seconds", f"{seconds:g}"]
     return cmd
+
+
+def run_log_path(trial_dir: Path) -> Path:
+    """The next attempt's LCM log in ``trials/NNN/``: ``run-1.lcm``, ``run-2.lcm``... (a re-run keeps the earlier)."""
+    names = (re.fullmatch(r"run-(\d+)\.lcm", f.name) for f in Path(trial_dir).glob("run-*.lcm"))
+    taken = [int(m.group(1)) for m in names if m]
+    return Path(trial_dir) / f"run-{max(taken, default=0) + 1}.lcm"
+
+
+def training_range(controller: str | None) -> tuple[str, EmbodimentBox] | None:
+    """(policy name, the shapes it was trained on) from its config (``embodiment_range``, or the one
+    ``embodiment`` of a single-shape policy); None when it ignores the shape or cannot be read here."""
+    import json
+
+    from eat_deploy.control.setup import default_policy_name
+    from eat_deploy.errors import UserError
+    from eat_deploy.policy.base import PolicyError, resolve
+
+    try:
+        name = controller or default_policy_name(walking_only=True)
+        config = json.loads((resolve(name) / "config.json").read_text(encoding="utf-8"))
+    except (UserError, PolicyError, OSError, ValueError):
+        return None
+    rng = config.get("embodiment_range")
+    if rng is None and config.get("embodiment") is not None:
+        rng = [config["embodiment"], config["embodiment"]]
+    if rng is None:
+        return None
+    try:
+        return Path(str(name)).name, EmbodimentBox.of(rng[0], rng[1])
+    except (TypeError, ValueError, IndexError):
+        return None
+
+
+def start_failure(info: dict) -> str | None:
+    """Why ``eat-deploy run`` did not start the trial (its policy never stepped: refused, a usage error, no
+    state...), in one line; None when the robot was driven: a trial, whatever its exit code."""
+    from eat_deploy.exit_codes import ExitCode
+
+    if int(info.get("policy_steps") or 0) > 0:
+        return None
+    code = info.get("exit_code")
+    reason = info.get("stop_reason") or info.get("error_line")
+    if not reason:
+        known = {int(c): c.meaning for c in ExitCode}
+        reason = known.get(code, "the policy never started") if isinstance(code, int) else "the policy never started"
+    return str(reason)
+
+
+def error_line(stderr_text: str) -> str | None:
+    """The one line that says why a command stopped, from its stderr (``error: ...``, ``refused to start: ...``,
+    else the last line)."""
+    text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", stderr_text)
+    lines = [line.strip(" \t│╭╮╰╯─") for line in text.splitlines()]
+    lines = [line for line in lines if line]
+    for line in reversed(lines):
+        if line.lower().startswith(("error:", "refused to start:")):
+            return line
+    return lines[-1] if lines else None
 
 
 #: after Ctrl-C, how long ``run`` may take for its own soft stop and damping (about 3 s) before SIGTERM [s]
@@ -172,8 +241,11 @@ class RunInterrupted(KeyboardInterrupt):
         self.summary = summary
 
 
-def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
+def launch_hardware_run(cmd: list[str], stderr_tail: list[str] | None = None) -> tuple[int, dict | None]:
     """Run ``eat-deploy run`` attached to this terminal; (exit code, its JSON summary or None).
+
+    ``stderr_tail``: ``run``'s stderr is passed through to this one as it comes and its last part is
+    appended there too (for :func:`error_line`: why a run stopped before its JSON summary).
 
     ``run`` gets a process group of its own, the terminal's foreground group while it runs (when this
     process has the terminal), so a Ctrl-C on the terminal reaches ``run`` alone, once: it soft-stops,
@@ -197,8 +269,21 @@ def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
             proc[0].send_signal(signal.SIGINT)
 
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    tee = None
     try:
-        proc.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, process_group=0))
+        err, env = None, None
+        if stderr_tail is not None:
+            read_end, err = os.pipe()
+            tee = threading.Thread(target=_tee, args=(read_end, stderr_tail), daemon=True)
+            tee.start()
+            if _is_tty(sys.stderr):  # run's colours, as on the terminal
+                env = dict(os.environ, FORCE_COLOR="1")
+        try:
+            proc.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, process_group=0,
+                                         env=env))
+        finally:
+            if err is not None:
+                os.close(err)  # run holds the write end; the tee ends at its exit
         if signals:  # before run existed
             proc[0].send_signal(signal.SIGINT)
         with _terminal_to(proc[0].pid):
@@ -206,6 +291,8 @@ def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if tee is not None:
+            tee.join(5)
     summary = None
     for line in reversed(out.strip().splitlines()):
         try:
@@ -217,6 +304,39 @@ def launch_hardware_run(cmd: list[str]) -> tuple[int, dict | None]:
     if signals or proc[0].returncode == ExitCode.INTERRUPTED:
         raise RunInterrupted(proc[0].returncode, summary)
     return proc[0].returncode, summary
+
+
+#: how much of run's stderr :func:`launch_hardware_run` keeps [characters]
+STDERR_TAIL_CHARS = 8000
+
+
+def _tee(fd: int, tail: list[str]) -> None:
+    """Copy ``fd`` (run's stderr) to this process's stderr as it comes; keep its last part in ``tail``."""
+    import codecs
+
+    decoder = codecs.getincrementaldecoder("utf-8")(errors="replace")
+    kept = ""
+    try:
+        while data := os.read(fd, 4096):
+            text = decoder.decode(data)
+            try:
+                sys.stderr.write(text)
+                sys.stderr.flush()
+            except (OSError, ValueError):  # our stderr is gone: keep reading so run never blocks
+                pass
+            kept = (kept + text)[-STDERR_TAIL_CHARS:]
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+        tail.append(kept)
+
+
+def _is_tty(stream) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
 
 
 def _wait_for_run(proc: subprocess.Popen, signals: list[float]) -> str:

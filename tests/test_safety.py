@@ -12,7 +12,7 @@ from eat_deploy.control.morphology import load_morphology
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.errors import UserError
 from sim_twin import robot
-from sim_twin.embodiment import Embodiment
+from sim_twin.embodiment import PAPER_STOCK, STOCK, Embodiment, EmbodimentBox
 from sim_twin.policy_io import action_to_q_des
 
 
@@ -125,3 +125,75 @@ def test_inference_time_limit():
     assert safety.check_inference_time(0.049).ok
     assert safety.check_inference_time(0.051).event == SafetyEvent.INFERENCE_OVERRUN
     assert safety.check_inference_time(10.0, None).ok  # lock-step: not checked
+
+
+# --- the measured envelope: run and demo hold a shape to it (else to the training range) ------------------
+TRAINED = EmbodimentBox((0.2, 0.2, 0.2), (0.4, 0.3, 0.3))
+ENVELOPE = EmbodimentBox((0.25, 0.175, 0.15), (0.4, 0.3, 0.25))
+
+
+def test_inside_the_envelope_but_outside_the_training_range_runs_with_one_note():
+    v = safety.judge_embodiment(STOCK, TRAINED, ENVELOPE)
+    assert v.refusal is None and not v.extrapolating
+    assert v.note.startswith("note: 0.3,0.195,0.195 is outside the policy's training range")
+    assert "inside its measured envelope (torso 0.25-0.4, front 0.175-0.3, hind 0.15-0.25)" in v.note
+    assert "\n" not in v.note
+    # inside both: nothing to say
+    assert safety.judge_embodiment(Embodiment(0.3, 0.2, 0.2), TRAINED, ENVELOPE) == safety.EmbodimentVerdict()
+
+
+def test_outside_the_envelope_is_refused_even_inside_the_training_range():
+    inside_training = Embodiment(0.2, 0.3, 0.3)
+    v = safety.judge_embodiment(inside_training, TRAINED, ENVELOPE)
+    assert v.refusal.startswith("embodiment outside the policy's measured envelope: torso 0.200 not in [0.250, 0.400]")
+    assert "hind_tibia 0.300 not in [0.150, 0.250]" in v.refusal and "--allow-extrapolation" in v.refusal
+    assert safety.check_embodiment(inside_training, (TRAINED.low, TRAINED.high), envelope=ENVELOPE) == v.refusal
+    forced = safety.judge_embodiment(inside_training, TRAINED, ENVELOPE, allow_extrapolation=True)
+    assert forced.refusal is None and forced.extrapolating and forced.note.startswith("warning: embodiment outside")
+
+
+def test_without_an_envelope_the_training_range_is_the_limit():
+    v = safety.judge_embodiment(STOCK, TRAINED, None)
+    assert v.refusal.startswith("embodiment outside the policy's training range: front_tibia 0.195 not in [0.200")
+    assert safety.judge_embodiment(Embodiment(0.3, 0.25, 0.25), TRAINED, None) == safety.EmbodimentVerdict()
+    assert safety.judge_embodiment(STOCK, None, None) == safety.EmbodimentVerdict()  # a policy that ignores e
+
+
+class _Policy:
+    name = "test-policy"
+
+    def __init__(self, config: dict, rng=None):
+        self.config = config
+        self._rng = rng
+
+    def embodiment_range(self):
+        return self._rng
+
+
+def test_the_limits_come_from_the_policy_config():
+    box = [[0.25, 0.175, 0.175], [0.35, 0.25, 0.25]]
+    single = _Policy({"embodiment": [0.3, 0.2, 0.2], "envelope": {"box": box}})
+    training, trained, envelope = safety.embodiment_limits(single)
+    assert training is None and trained == EmbodimentBox((0.3, 0.2, 0.2), (0.3, 0.2, 0.2))
+    assert envelope == EmbodimentBox.of(*box) and safety.embodiment_limit(single) == envelope
+    v = safety.judge_embodiment(STOCK, training, envelope, trained=trained)
+    assert v.refusal is None and "training shape (torso 0.3, front 0.2, hind 0.2)" in v.note
+    # a single-shape policy without an envelope is held to nothing, as before the envelope
+    assert safety.embodiment_limit(_Policy({"embodiment": [0.3, 0.2, 0.2]})) is None
+    ranged = _Policy({}, (np.float32([0.2, 0.2, 0.2]), np.float32([0.4, 0.3, 0.3])))
+    assert safety.embodiment_limits(ranged)[2] is None
+    assert safety.embodiment_limit(ranged).contains(Embodiment(0.4, 0.3, 0.2))
+
+
+def test_the_default_body_is_the_stock_robot_when_the_envelope_holds_it():
+    from eat_deploy.control.setup import default_embodiment, trained_shape_warning
+
+    rng = (np.float32([0.2, 0.2, 0.2]), np.float32([0.4, 0.3, 0.3]))
+    assert default_embodiment(_Policy({}, rng)) == PAPER_STOCK  # the training range excludes the 0.195 m tibia
+    enveloped = _Policy({"envelope": {"box": [list(ENVELOPE.low), list(ENVELOPE.high)]}}, rng)
+    assert default_embodiment(enveloped) == STOCK
+    # a single-shape policy with an envelope: the controller says it once, the run's own warning stays quiet
+    single = _Policy({"embodiment": [0.3, 0.2, 0.2]})
+    assert trained_shape_warning(single, STOCK) is not None
+    single.config["envelope"] = {"box": [[0.25, 0.15, 0.15], [0.35, 0.25, 0.25]]}
+    assert trained_shape_warning(single, STOCK) is None

@@ -2,7 +2,9 @@
 
 It stands up, starts the policy at once, and after ``--seconds`` (policy time, as in ``run``)
 damps and prints the distance and speed (:mod:`eat_deploy.control.in_process`).  Policy: ``eat``
-if bundled, else ``ppo-single`` if bundled, else it only stands.
+if bundled, else ``ppo-single`` if bundled, else it only stands.  Any shape inside the policy's measured
+envelope runs (one line says when it is outside the training range); outside it, demo refuses (exit 3)
+unless ``--allow-extrapolation`` (the controller's check, :func:`eat_deploy.control.safety.judge_embodiment`).
 """
 
 from __future__ import annotations
@@ -24,10 +26,12 @@ def demo(
         help="Policy name or path; default eat, else ppo-single, else stand only.")] = None,
     embodiment: Annotated[str | None, typer.Option(
         help="T,F,H in metres; default: the policy's own shape, else the stock Mini Cheetah (0.30,0.195,0.195) "
-        "if inside the policy's range, else the paper's stock shape (0.30,0.2,0.2).")] = None,
+        "if inside the policy's measured envelope (else its training range), else the paper's stock shape "
+        "(0.30,0.2,0.2).")] = None,
     morphology: Morphology = None,
     terrain: Annotated[str, typer.Option(help="flat or step.")] = "flat",
-    allow_extrapolation: Annotated[bool, typer.Option(help="Run outside the policy's embodiment range.")] = False,
+    allow_extrapolation: Annotated[bool, typer.Option(
+        help="Run outside the policy's measured envelope (else its training range).")] = False,
     seed: Seed = DEFAULT_SEED,
     log: Log = None,
     json_out: Json = False,
@@ -48,7 +52,7 @@ def demo(
     fixed = parse_command(command)
     if log is not None:
         check_writable(log, "LCM log")
-    console = Console(stderr=True, highlight=False)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)  # one message, one line
     pol = resolve_policy(policy, allow_stand_fallback=True)
     check_command_fits(pol, fixed)
     e = resolve_embodiment(embodiment, morphology, pol)

@@ -190,17 +190,21 @@ class Controller(Endings):
             return ObsSpec()
 
     def _check_embodiment(self) -> None:
-        rng = self.policy.embodiment_range() if hasattr(self.policy, "embodiment_range") else None
-        problem = safety.check_embodiment(self.embodiment, rng, allow_extrapolation=False)
-        if problem is None:
+        """The shape inside the policy's envelope (else its training range) runs; one line when it is
+        outside what the policy was trained on; outside the limit refused unless --allow-extrapolation."""
+        training, trained, envelope = safety.embodiment_limits(self.policy)
+        verdict = safety.judge_embodiment(self.embodiment, training, envelope, self.config.allow_extrapolation,
+                                          trained=trained)
+        if verdict.refusal is not None:
+            self.refuse(verdict.refusal)
             return
-        if self.config.allow_extrapolation:
-            self.extrapolating = True
-            clamped = getattr(self.policy, "embodiment_input", "") == "clamp"
-            seen = "the policy sees the nearest trained shape" if clamped else "the policy sees it as it is"
-            self.log(f"warning: {problem.split(' (pass')[0]}; running anyway (--allow-extrapolation), {seen}")
-            return
-        self.refuse(problem)
+        self.extrapolating = verdict.extrapolating
+        if verdict.note is not None:
+            seen = ""
+            if training is not None and not training.contains(self.embodiment):  # an e-conditioned policy
+                clamped = getattr(self.policy, "embodiment_input", "") == "clamp"
+                seen = ", the policy sees " + ("the nearest trained shape" if clamped else "it as it is")
+            self.log(verdict.note + seen)
 
     def close(self) -> None:
         self.state.close()

@@ -183,22 +183,83 @@ def check_embodiment(
     policy_range: tuple[np.ndarray, np.ndarray] | None,
     allow_extrapolation: bool = False,
     tol: float = RANGE_TOL,
+    envelope: EmbodimentBox | None = None,
 ) -> str | None:
-    """None when ``e`` lies inside the policy's training range, else the reason (refuse to start).
+    """None when ``e`` may run, else the reason (refuse to start): :func:`judge_embodiment`'s refusal."""
+    training = None if policy_range is None else EmbodimentBox.of(*policy_range)
+    return judge_embodiment(e, training, envelope, allow_extrapolation, tol).refusal
 
-    A policy without a range (``embodiment_range()`` is None: it ignores e) always passes, and
-    ``allow_extrapolation`` lets an out-of-range shape through (the caller warns).
+
+@dataclass(frozen=True)
+class EmbodimentVerdict:
+    """May ``e`` run: ``refusal`` (None: yes), the one ``note`` to say, whether it runs past its limit."""
+
+    refusal: str | None = None
+    note: str | None = None
+    extrapolating: bool = False
+
+
+def embodiment_limits(policy) -> tuple[EmbodimentBox | None, EmbodimentBox | None, EmbodimentBox | None]:
+    """(training range, trained shapes, measured envelope) of a policy; each None where it has none.
+
+    The training range is ``embodiment_range()`` (None: the policy ignores e or has one shape); the trained
+    shapes are that range, or the one shape of a single-shape policy (``config["embodiment"]``); the envelope is
+    ``config["envelope"]["box"]`` (``eat-deploy policy envelope --write``).
     """
-    if policy_range is None or allow_extrapolation:
-        return None
-    bad = [f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]" for n, v, a, b in EmbodimentBox.of(*policy_range).outside(e, tol)]
+    rng = policy.embodiment_range() if hasattr(policy, "embodiment_range") else None
+    training = None if rng is None else EmbodimentBox.of(*rng)
+    config = getattr(policy, "config", None) or {}
+    single = config.get("embodiment")
+    trained = training or (None if single is None else EmbodimentBox.of(single, single))
+    box = (config.get("envelope") or {}).get("box")
+    envelope = None if box is None else EmbodimentBox.of(*box)
+    return training, trained, envelope
+
+
+def embodiment_limit(policy) -> EmbodimentBox | None:
+    """The box a run is held to: the measured envelope, else the training range (None: no limit)."""
+    training, _, envelope = embodiment_limits(policy)
+    return envelope or training
+
+
+def _describe(box: EmbodimentBox) -> str:
+    """``torso 0.25-0.4, front 0.175-0.3, hind 0.15-0.25`` (one value where the box is one value thick)."""
+    return ", ".join(f"{name} " + (f"{lo:.3g}-{hi:.3g}" if hi > lo else f"{lo:.3g}") for name, lo, hi in
+                     zip(("torso", "front", "hind"), box.low, box.high, strict=True))
+
+
+def judge_embodiment(
+    e: Embodiment,
+    training: EmbodimentBox | None,
+    envelope: EmbodimentBox | None = None,
+    allow_extrapolation: bool = False,
+    tol: float = RANGE_TOL,
+    trained: EmbodimentBox | None = None,
+) -> EmbodimentVerdict:
+    """THE embodiment rule of run and demo: inside the envelope (else the training range) runs, outside refuses.
+
+    ``envelope``: where the policy was measured to walk; without one the training range is the limit, and
+    with neither (a policy that ignores e) every shape runs.  Inside the limit but outside the ``trained``
+    shapes (default: the training range), the note says so; ``allow_extrapolation`` turns a refusal into a
+    warning note.
+    """
+    limit = envelope or training
+    trained = trained or training
+    if limit is None:
+        return EmbodimentVerdict()
+    what = "measured envelope" if envelope is not None else "training range"
+    bad = [f"{n} {v:.3f} not in [{a:.3f}, {b:.3f}]" for n, v, a, b in limit.outside(e, tol)]
     if bad:
-        return (
-            "embodiment outside the policy's training range: "
-            + "; ".join(bad)
-            + " (pass --allow-extrapolation to run anyway)"
-        )
-    return None
+        reason = f"embodiment outside the policy's {what}: " + "; ".join(bad)
+        if allow_extrapolation:
+            return EmbodimentVerdict(note=f"warning: {reason}; running anyway (--allow-extrapolation)",
+                                     extrapolating=True)
+        return EmbodimentVerdict(refusal=reason + " (pass --allow-extrapolation to run anyway)")
+    if trained is not None and not trained.contains(e, tol):
+        shapes = "shape" if trained.low == trained.high else "range"
+        return EmbodimentVerdict(note=f"note: {e} is outside the policy's training {shapes} ({_describe(trained)}), "
+                                      f"inside its measured envelope ({_describe(limit)})")
+    return EmbodimentVerdict()
 
 
 # --- commands --------------------------------------------------------------------------------------

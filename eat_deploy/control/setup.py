@@ -6,8 +6,9 @@ One rule for every command (run, demo, bench loop, evolve, twin, calibrate, repl
   command may only stand);
 * the body: ``--embodiment T,F,H`` or ``--morphology FILE`` (never both), else
   :func:`default_embodiment` of the policy: the shape it was trained on, else the real robot's
-  :data:`~sim_twin.embodiment.STOCK` if inside its range, else the paper's
-  :data:`~sim_twin.embodiment.PAPER_STOCK`, else the centre of its range; without a policy, STOCK.
+  :data:`~sim_twin.embodiment.STOCK` if inside its limit (the measured envelope, else the training range,
+  :func:`eat_deploy.control.safety.embodiment_limit`), else the paper's
+  :data:`~sim_twin.embodiment.PAPER_STOCK`, else the centre of that box; without a policy, STOCK.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from eat_deploy.errors import UserError
 from eat_deploy.paths import check_text
-from sim_twin.embodiment import PAPER_STOCK, STOCK, Embodiment, EmbodimentBox, EmbodimentError
+from sim_twin.embodiment import PAPER_STOCK, STOCK, Embodiment, EmbodimentError
 
 #: bundled policies tried, in order, when --policy is not given
 DEFAULT_POLICIES = ("eat", "ppo-single")
@@ -76,10 +77,11 @@ def default_embodiment(policy=None) -> Embodiment:
     trained = getattr(policy, "config", {}).get("embodiment")
     if trained is not None:
         return Embodiment.from_sequence(trained)
-    rng = policy.embodiment_range() if hasattr(policy, "embodiment_range") else None
-    if rng is None:
+    from eat_deploy.control.safety import embodiment_limit
+
+    box = embodiment_limit(policy)
+    if box is None:
         return STOCK
-    box = EmbodimentBox.of(*rng)
     for shape in (STOCK, PAPER_STOCK):  # the robot's own shape, else the paper's stock shape
         if box.contains(shape):
             return shape
@@ -103,9 +105,12 @@ def resolve_embodiment(embodiment: str | None, morphology: Path | None, policy=N
 
 
 def trained_shape_warning(policy, e: Embodiment) -> str | None:
-    """A warning when a single-shape policy runs on another body; None otherwise."""
+    """A warning when a single-shape policy runs on another body; None otherwise, and None for a policy with a
+    measured envelope: the controller's embodiment check says it then (one line, not two)."""
+    from eat_deploy.control.safety import embodiment_limits
+
     trained = getattr(policy, "config", {}).get("embodiment")
-    if trained is None:
+    if trained is None or embodiment_limits(policy)[2] is not None:
         return None
     if max(abs(float(a) - float(b)) for a, b in zip(trained, e.to_list(), strict=True)) > 1e-6:
         return f"warning: policy {policy.name!r} was trained on {tuple(trained)}, the robot is {e}"

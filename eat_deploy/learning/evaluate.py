@@ -36,21 +36,25 @@ def policy_label(spec: str, taken: set[str]) -> str:
 
 
 def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: int, nthread: int,
-            on_step=None, command=None) -> dict[str, np.ndarray]:
+            on_step=None, command=None, rand=None, env_overrides: dict | None = None) -> dict[str, np.ndarray]:
     """First-episode return, distance and fall flag of ``agents`` robots per shape: arrays (cells, agents).
 
     Each step is the controller's, batched (``eat_deploy.control.batched_step``): the observation the
     policy's config asks for, the action check (a robot with a bad action is stopped: it counts as
     fallen), the PD targets clamped into the joint limits.  ``command`` (vx, vy, yaw rate) is held for every
     robot (default: the forward command); a policy without the command block walks at its own fixed one.
+    ``rand`` replaces the randomisation ``noisy`` picks and ``env_overrides`` replace :class:`EnvConfig` fields
+    (``Randomization.off()``, no observation noise and the controller's tilt trip: the nominal twin that
+    ``eat-deploy policy envelope`` measures).
     """
     from eat_deploy.control.batched_step import ClampedEnv
     from eat_deploy.control.policy_step import ObsSpec, act_batch
     from sim_twin.env import EnvConfig, Randomization
 
     emb = [e for e in shapes for _ in range(agents)]
-    rand = Randomization().noisy() if noisy else Randomization()
-    cfg = EnvConfig(episode_s=seconds, obs_noise=1.0, nthread=nthread)
+    if rand is None:
+        rand = Randomization().noisy() if noisy else Randomization()
+    cfg = EnvConfig(**{"episode_s": seconds, "obs_noise": 1.0, "nthread": nthread, **(env_overrides or {})})
     env = ClampedEnv(emb, ObsSpec.of(policy), cfg=cfg, rand=rand, seed=seed, command=command)
     n, steps = env.num_envs, env.max_episode_length
     obs = env.reset()

@@ -8,6 +8,13 @@ latency), and reports readings with the robot's semantics (see :class:`RobotStat
 hold: ``"robot"``, the robot's own estimate (:mod:`sim_twin.estimator`, updated at every controller tick
 from the twin's IMU sample and joint readings), or ``"cheater"``, ground truth (Cheetah-Software's
 cheater mode).
+
+Perturbations of the robot (the reality-gap evaluation, ``eat-deploy eval --perturb``), each a parameter
+of the part that owns it: ``latency_s`` (here), the actuator's gain scales (:class:`ActuatorParams`),
+the ground (:class:`Terrain`: friction, rough, sill), ``payload_kg`` at ``payload_offset`` from the trunk's
+CoM (:func:`sim_twin.randomization.add_point_mass`, as the training env adds mass), ``imu_tilt`` (the IMU
+mounted tilted: every orientation, rate and acceleration reading is in the tilted frame) and
+``joint_offset`` (encoder zero errors added to every joint-angle reading, the estimator's included).
 """
 
 from __future__ import annotations
@@ -23,9 +30,10 @@ from sim_twin import estimator as robot_estimator
 from sim_twin import kinematics, robot
 from sim_twin.actuation import DEFAULT_PARAMS, ActuatorParams, NativePD
 from sim_twin.embodiment import STOCK, Embodiment
-from sim_twin.model import FOOT_GEOMS, TRUNK_GEOM, build_model
+from sim_twin.model import FOOT_GEOMS, TRUNK_GEOM, build_spec
 from sim_twin.policy_io import projected_gravity
-from sim_twin.terrain import FLAT, Terrain
+from sim_twin.randomization import add_point_mass
+from sim_twin.terrain import FLAT, Terrain, add_relief
 
 #: a tilt beyond this (angle between body z and world z) counts as a fall [rad]
 FALL_TILT = 1.0
@@ -117,10 +125,26 @@ class Twin:
         joint_friction: float | np.ndarray | None = None,
         fixed_base: bool = False,
         estimator: str = DEFAULT_ESTIMATOR,
+        payload_kg: float = 0.0,
+        payload_offset: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
+        imu_tilt: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
+        joint_offset: float | np.ndarray = 0.0,
     ) -> None:
         """``fixed_base``: the trunk held on a stand, feet clear (sim_twin.model.build_spec).
-        ``estimator``: ``"robot"`` or ``"cheater"`` (module docstring)."""
+        ``estimator``: ``"robot"`` or ``"cheater"`` (module docstring).
+        ``payload_kg`` / ``payload_offset``: a point mass on the trunk, offset (x, y, z) from its CoM [m].
+        ``imu_tilt``: rotation vector (roll, pitch, yaw axes) [rad] of the IMU's mounting error.
+        ``joint_offset``: added to every joint-angle reading [rad] (a number, or 12)."""
         self.estimator = robot_estimator.check_kind(estimator)
+        self.payload_kg = float(payload_kg)
+        self.payload_offset = np.asarray(payload_offset, dtype=np.float64).reshape(3).copy()
+        if self.payload_kg < 0:
+            raise ValueError(f"payload must be >= 0 kg, got {self.payload_kg}")
+        self.imu_tilt = np.asarray(imu_tilt, dtype=np.float64).reshape(3).copy()
+        self.joint_offset = np.broadcast_to(np.asarray(joint_offset, dtype=np.float64), (robot.NUM_JOINTS,)).copy()
+        self._imu_frame = _tilt_quat(self.imu_tilt)  # body -> IMU rotation (identity when untilted)
+        self._imu_rot = _rotation(self._imu_frame)
+        self._tilted = bool(np.any(self.imu_tilt))
         self.fixed_base = fixed_base
         self.joint_damping = joint_damping
         self.joint_friction = joint_friction
@@ -137,7 +161,11 @@ class Twin:
 
     # --- model -------------------------------------------------------------------------
     def _build(self) -> None:
-        self.model = build_model(self.embodiment, self.terrain, self.dt, fixed_base=self.fixed_base)
+        spec = build_spec(self.embodiment, self.terrain.ground(), self.dt, fixed_base=self.fixed_base)
+        relief = add_relief(spec, self.terrain)
+        self.model = spec.compile()
+        if self.payload_kg:
+            add_point_mass(self.model, self.model.body("trunk").id, self.payload_kg, self.payload_offset)
         if self.joint_damping is not None:  # identified values (calibration/), else MiniCheetah.h
             self.model.dof_damping[6:] = self.joint_damping
         if self.joint_friction is not None:
@@ -145,7 +173,7 @@ class Twin:
         self.data = mujoco.MjData(self.model)
         self._shanks = self.embodiment.shanks
         self._trunk_geom = self.model.geom(TRUNK_GEOM).id
-        self._ground = {self.model.geom(n).id for n in ("floor", "platform") if _has_geom(self.model, n)}
+        self._ground = {self.model.geom(n).id for n in ("floor", "platform", *relief) if _has_geom(self.model, n)}
         self._foot_geoms = [self.model.geom(n).id for n in FOOT_GEOMS]
         self._acc_adr = self.model.sensor("imu_acc").adr[0]
         self._imu_adr = self.model.sensor("imu_quat").adr[0]
@@ -204,7 +232,7 @@ class Twin:
         """One controller tick of the robot's estimator: this instant's IMU sample and joint readings."""
         imu = self.imu()
         d, noise = self.data, self.noise
-        q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
+        q, qd = d.qpos[7:] + self.joint_offset, d.qvel[6:].copy()
         if noise is not None:
             q += self.rng.normal(0.0, noise.joint_q, 12)
             qd += self.rng.normal(0.0, noise.joint_qd, 12)
@@ -258,11 +286,15 @@ class Twin:
     def state(self) -> RobotState:
         """Everything the robot would publish now, with its frames and conventions."""
         d, noise = self.data, self.noise
-        q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
+        q, qd = d.qpos[7:] + self.joint_offset, d.qvel[6:].copy()
         omega_body = d.qvel[3:6].copy()
         acc = d.sensordata[self._acc_adr:self._acc_adr + 3].copy()
         quat = np.empty(4)
         mujoco.mju_mulQuat(quat, self._unyaw, d.qpos[3:7])
+        if self._tilted:  # what a tilted IMU reports: its own frame's orientation, rates and acceleration
+            quat = _quat_mul(quat, self._imu_frame)
+            omega_body = self._imu_rot.T @ omega_body
+            acc = self._imu_rot.T @ acc
         if noise is not None:
             q += self.rng.normal(0.0, noise.joint_q, 12)
             qd += self.rng.normal(0.0, noise.joint_qd, 12)
@@ -316,6 +348,10 @@ class Twin:
         out = np.empty(13)
         out[:4] = s[:4]
         out[7:] = s[4:]
+        if self._tilted:
+            out[:4] = _quat_mul(out[:4], self._imu_frame)
+            out[7:10] = self._imu_rot.T @ out[7:10]
+            out[10:] = self._imu_rot.T @ out[10:]
         if self.noise is not None:
             out[:4] += self.rng.normal(0.0, self.noise.quat, 4)
             out[:4] /= np.linalg.norm(out[:4])
@@ -348,7 +384,8 @@ class Twin:
         """A fresh twin with the same shape and terrain and some parameters replaced."""
         args = dict(embodiment=self.embodiment, terrain=self.terrain, dt=self.dt, latency_s=self.latency_s,
                     noise=self.noise, actuator=self.actuator, joint_damping=self.joint_damping,
-                    joint_friction=self.joint_friction, estimator=self.estimator)
+                    joint_friction=self.joint_friction, estimator=self.estimator, payload_kg=self.payload_kg,
+                    payload_offset=self.payload_offset, imu_tilt=self.imu_tilt, joint_offset=self.joint_offset)
         args.update(kw)
         return Twin(**args)
 
@@ -361,6 +398,15 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = np.empty(4)
     mujoco.mju_mulQuat(out, a, b)
     return out
+
+
+def _tilt_quat(rotvec: np.ndarray) -> np.ndarray:
+    """The unit quaternion (w, x, y, z) of a rotation vector [rad]."""
+    quat = np.array([1.0, 0.0, 0.0, 0.0])
+    angle = float(np.linalg.norm(rotvec))
+    if angle > 0:
+        mujoco.mju_axisAngle2Quat(quat, np.asarray(rotvec, dtype=np.float64) / angle, angle)
+    return quat
 
 
 def _rotation(quat: np.ndarray) -> np.ndarray:

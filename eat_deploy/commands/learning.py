@@ -43,6 +43,30 @@ def _emb_noise(text: str) -> float | list[float]:
     return vals[0] if len(vals) == 1 else vals
 
 
+def _gap_eval(policies: list[str], perturb: list[str] | None, suite: str | None, embodiment: str, *, trials: int,
+              seconds: float, seed: int, allow_extrapolation: bool, command, out: Path | None, as_json: bool) -> None:
+    """``eval --perturb / --suite``: the reality-gap evaluation in the twin (eat_deploy.learning.gap)."""
+    from eat_deploy.control.setup import parse_embodiment
+    from eat_deploy.learning.gap import evaluate_gap, perturbations, write_gap_outputs
+
+    perts = perturbations(perturb, suite)  # parsed before anything runs: a bad key is one line, exit 2
+    e = parse_embodiment(embodiment)
+    res = evaluate_gap(policies, perts, e, trials=trials, seconds=seconds, seed=seed,
+                       allow_extrapolation=allow_extrapolation, command=command, suite=suite,
+                       progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr, flush=True))
+    if out is not None:
+        res["outputs"] = write_gap_outputs(res, out)
+        print(f"wrote {res['outputs']['json']} and {res['outputs']['png']}", file=sys.stderr)
+    if as_json:
+        print(json.dumps(res))
+        return
+    for name, p in res["policies"].items():
+        for label, c in p["cells"].items():
+            share = f"{100 * c['of_nominal']:4.0f} %" if c.get("of_nominal") is not None else "      "
+            verdict = "" if "pass" not in c else ("  ok" if c["pass"] else "  MISS")
+            print(f"{name:12s} {label:32s} dist {c['distance_m']:5.2f} m {share}  falls {c['fall_rate']:.2f}{verdict}")
+
+
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @app.command("train")
     def train_cmd(
@@ -117,21 +141,45 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         trials: int = typer.Option(3),
         agents: int = typer.Option(4, help="robots per cell and trial"),
         noisy: bool = typer.Option(False, help="double the friction / mass / push randomisation"),
-        seconds: float = typer.Option(20.0, help="episode length (s): 1000 steps at 50 Hz"),
+        seconds: float = typer.Option(None, help="episode length (s); default 20 on the grid (1000 steps at "
+                                      "50 Hz), 10 in the twin"),
         seed: Seed = DEFAULT_SEED,
         threads: Threads = DEFAULT_THREADS,
         embodiment_input: str = typer.Option(None, help="clamp | raw: how e-conditioned policies see e outside "
                                              "their trained range (default: what each checkpoint says, clamp)"),
         as_json: Json = False,
-        out: Path = typer.Option(None, "--out", help="folder for eval.json and heatmap.png"),
+        out: Path = typer.Option(None, "--out", help="folder for eval.json and heatmap.png (gap.json and gap.png "
+                                 "in the twin)"),
         command: Command = None,
+        perturb: list[str] = typer.Option(None, "--perturb", help="KEY=VALUE[,KEY=VALUE...]: evaluate in the twin "
+                                          "under this perturbation and the nominal twin (repeatable; keys: "
+                                          "docs/gap.md)"),
+        suite: str = typer.Option(None, "--suite", help="gap: evaluate in the twin under the fixed gap suite "
+                                  "(docs/gap.md)"),
+        embodiment: str = typer.Option("0.30,0.195,0.195", "--embodiment", help="T,F,H of the twin's robot "
+                                       "(with --perturb / --suite)"),
+        allow_extrapolation: bool = typer.Option(False, "--allow-extrapolation", help="in the twin, run shapes "
+                                                 "outside a policy's embodiment range"),
     ) -> None:
-        """Batched rollouts of policies over an embodiment grid: per-cell returns, heatmap, best per cell."""
-        from eat_deploy.learning.evaluate import evaluate, write_outputs
+        """Batched rollouts of policies over an embodiment grid: per-cell returns, heatmap, best per cell.
 
+        With --perturb or --suite: the reality-gap evaluation instead, in the twin behind the robot's own
+        controller (distance and fall rate per policy and perturbation)."""
         if out is not None:
             check_writable(out, "evaluation folder", folder=True)
+        if seconds is not None and seconds <= 0:
+            raise UserError("--seconds must be positive")
         _threads(threads)
+        if perturb or suite:
+            if noisy:
+                raise UserError("--noisy is the training env's setting; in the twin give --perturb or --suite only")
+            _gap_eval(policy, perturb, suite, embodiment, trials=trials, seconds=seconds or 10.0, seed=seed,
+                      allow_extrapolation=allow_extrapolation, command=parse_command(command), out=out,
+                      as_json=as_json)
+            return
+        from eat_deploy.learning.evaluate import evaluate, write_outputs
+
+        seconds = seconds or 20.0
         res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
                        nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr),
                        embodiment_input=embodiment_input, command=parse_command(command))

@@ -199,7 +199,7 @@ def bench_loop(
     foxglove: Annotated[bool, typer.Option(
         "--foxglove", help="One run with the Foxglove live view wired in and a client subscribed, its publishing "
         "switched off and on every second: the figures of both conditions and their difference (needs the "
-        "[foxglove] extra).")] = False,
+        "foxglove extra, foxglove-sdk).")] = False,
 ) -> None:
     """Control-loop timing against the twin (twin in a thread, memq://, never the network).
 

@@ -17,7 +17,7 @@ DEFAULT_HOST = "127.0.0.1"
 
 #: the options of every command with a live view (run, twin, bench loop)
 FoxgloveFlag = Annotated[bool, typer.Option(
-    "--foxglove", help="Serve a live Foxglove view (WebSocket, ws://127.0.0.1:PORT; needs the [foxglove] extra; "
+    "--foxglove", help="Serve a live Foxglove view (WebSocket, ws://127.0.0.1:PORT; needs the foxglove extra; "
     "docs/robot.md, 'Live view in Foxglove').")]
 FoxglovePort = Annotated[int, typer.Option(
     min=0, max=65535, help="Port of the --foxglove live view (0: any free port, printed at start).")]

@@ -20,7 +20,7 @@ import numpy as np
 
 from sim_twin import kinematics, robot
 from sim_twin.embodiment import STOCK, Embodiment
-from sim_twin.terrain import FLAT, Terrain
+from sim_twin.terrain import FLAT, Terrain, add_relief, check_kind, ground_contact
 
 DEFAULT_DT = 0.001  # Cheetah-Software simulator dynamics_dt
 TRUNK_GEOM = "trunk"
@@ -145,16 +145,16 @@ def _add_leg(spec: mujoco.MjSpec, trunk, e: Embodiment, leg: int) -> None:
 
 
 def _add_terrain(spec: mujoco.MjSpec, terrain: Terrain) -> None:
-    ground = dict(contype=1, conaffinity=0, priority=1, friction=[terrain.friction, 0.005, 0.0001])
+    """The ground of any terrain kind: the floor plane (``step``: lowered by the step height, with the
+    platform the robot starts on), then the relief of ``rough`` and ``sill`` (:func:`add_relief`)."""
+    check_kind(terrain.kind)  # an unknown kind is an error, never some other ground
+    ground = ground_contact(terrain.friction)
     world = spec.worldbody
-    if terrain.kind == "flat":
-        world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
-                       rgba=[0.8, 0.85, 0.9, 1], **ground)
-        return
-    h, d, back = terrain.step_height, terrain.step_distance, 5.0
+    h = terrain.step_height if terrain.kind == "step" else 0.0
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, -h], size=[0, 0, 0.05],
                    rgba=[0.8, 0.85, 0.9, 1], **ground)
     if h > 0:
+        d, back = terrain.step_distance, 5.0
         world.add_geom(
             name="platform",
             type=mujoco.mjtGeom.mjGEOM_BOX,
@@ -163,6 +163,7 @@ def _add_terrain(spec: mujoco.MjSpec, terrain: Terrain) -> None:
             rgba=[0.7, 0.75, 0.8, 1],
             **ground,
         )
+    add_relief(spec, terrain)
 
 
 def build_spec(e: Embodiment = STOCK, terrain: Terrain = FLAT, dt: float = DEFAULT_DT,

@@ -71,6 +71,18 @@ class TwinControl:
     """Codes of ``eat_twin_control_t.command`` (see its .lcm file)."""
 
     NONE, RESET, PAUSE, RESUME, STEP, SET_EMBODIMENT, PUSH, SET_TERRAIN, SHUTDOWN = range(9)
+    #: ``eat_twin_control_t.terrain`` codes: the message carries a step's height and distance and the friction,
+    #: not the rough patch's height and seed nor the sill's, so ``rough`` and ``sill`` are start-up only
+    TERRAINS = {0: "flat", 1: "step"}
+
+
+def control_terrain(msg: eat_twin_control_t) -> Terrain:
+    """The terrain a set-terrain message asks for; ValueError for a code it cannot carry."""
+    kind = TwinControl.TERRAINS.get(int(msg.terrain))
+    if kind is None:
+        raise ValueError(f"set terrain: code {msg.terrain} is not one eat_twin_control carries (0 flat, 1 step); "
+                         "rough and sill are set when the twin starts (eat-deploy twin --terrain)")
+    return Terrain(kind, float(msg.step_height), float(msg.step_distance) or 0.5, float(msg.friction) or 1.0)
 
 
 @dataclass
@@ -236,9 +248,7 @@ class TwinServer:
         elif code == TwinControl.PUSH:
             t.push(np.array(msg.push_velocity, dtype=np.float64))
         elif code == TwinControl.SET_TERRAIN:
-            kind = "step" if msg.terrain == 1 else "flat"
-            t.set_terrain(Terrain(kind, float(msg.step_height), float(msg.step_distance) or 0.5,
-                                  float(msg.friction) or 1.0))
+            t.set_terrain(control_terrain(msg))
         elif code == TwinControl.SHUTDOWN:
             self.shutdown = True
 

@@ -1,8 +1,8 @@
 """Terrain presets: flat ground, a step down ahead of the robot, rough ground, or a sill across the path.
 
 ``rough`` and ``sill`` are flat ground with relief on it; their geometry is :func:`add_relief` (the one
-place it is built), which :class:`sim_twin.twin.Twin` adds to the model after the ground of
-:meth:`Terrain.ground`.
+place it is built), which :func:`sim_twin.model.build_spec` adds after the floor.  Every ground geom has
+the contact settings of :func:`ground_contact`.
 """
 
 from __future__ import annotations
@@ -49,8 +49,7 @@ class Terrain:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.kind not in TERRAIN_KINDS:
-            raise ValueError(f"terrain must be one of {TERRAIN_KINDS}, got {self.kind!r}")
+        check_kind(self.kind)
         if not 0.0 <= self.step_height <= 0.5:
             raise ValueError(f"step height must be in [0, 0.5] m, got {self.step_height}")
         if not 0.0 < self.step_distance <= 20.0:
@@ -72,7 +71,8 @@ class Terrain:
 
 
     def ground(self) -> Terrain:
-        """The ground :mod:`sim_twin.model` builds: flat for the relief kinds (their relief is :func:`add_relief`)."""
+        """This terrain without its relief (flat ground for ``rough`` and ``sill``): the model built on it plus
+        :func:`add_relief` is the model of this terrain."""
         return Terrain("flat", friction=self.friction) if self.kind in RELIEF_KINDS else self
 
     def relief_boxes(self) -> list[tuple[str, list[float], list[float]]]:
@@ -100,12 +100,26 @@ class Terrain:
         return boxes
 
 
+def check_kind(kind: str) -> str:
+    """``kind`` if it is one of :data:`TERRAIN_KINDS`, else a ValueError that lists them."""
+    if kind not in TERRAIN_KINDS:
+        raise ValueError(f"terrain must be one of {', '.join(TERRAIN_KINDS)}, got {kind!r}")
+    return kind
+
+
+def ground_contact(friction: float) -> dict:
+    """The contact settings of every ground geom (floor, platform, relief): it touches the robot's feet and
+    trunk but not itself, and its priority makes the contact take the ground's ``friction`` (sliding,
+    torsional, rolling)."""
+    return dict(contype=1, conaffinity=0, priority=1, friction=[friction, 0.005, 0.0001])
+
+
 def add_relief(spec, terrain: Terrain) -> list[str]:
-    """Add the relief of ``terrain`` (static boxes, the ground's friction and contact settings) to an MjSpec
-    built on ``terrain.ground()``; the names of the geoms added (they count as ground)."""
+    """Add the relief of ``terrain`` (static boxes with :func:`ground_contact`) to an MjSpec; the names of the
+    geoms added (they count as ground).  None for flat and step."""
     import mujoco
 
-    ground = dict(contype=1, conaffinity=0, priority=1, friction=[terrain.friction, 0.005, 0.0001])
+    ground = ground_contact(terrain.friction)
     names = []
     for name, pos, size in terrain.relief_boxes():
         spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=pos, size=size,

@@ -150,6 +150,29 @@ def test_sill_and_rough_terrain_have_relief_and_count_as_ground():
     assert max(heights) <= 0.02 + 1e-6 and np.std(heights) > 0.002
 
 
+
+def test_set_terrain_over_lcm_refuses_the_kinds_the_message_cannot_carry():
+    """eat_twin_control has a step's fields only: a rough or sill code is refused (counted, said), not made flat."""
+    import lcm
+
+    from lcm_types import eat_twin_control_t
+    from sim_twin.server import TwinControl, TwinServer
+    from sim_twin.terrain import Terrain
+
+    lc = lcm.LCM("memq://")
+    server = TwinServer(Twin(terrain=Terrain("sill")), lc)
+    msg = eat_twin_control_t()
+    msg.command, msg.terrain = TwinControl.SET_TERRAIN, 3
+    lc.publish("eat_twin_control", msg.encode())
+    server.poll()
+    assert server.stats.bad_commands == 1 and server.twin.terrain.kind == "sill"
+    assert "code 3 is not one eat_twin_control carries" in server.last_error and "--terrain" in server.last_error
+    msg.terrain = 1
+    lc.publish("eat_twin_control", msg.encode())
+    server.poll()
+    assert server.stats.bad_commands == 1 and server.twin.terrain.kind == "step"
+    server.close()
+
 # --- end to end ----------------------------------------------------------------------------------------------
 def test_eval_perturb_end_to_end(tmp_path):
     out = tmp_path / "gap"

@@ -136,3 +136,37 @@ def test_step_terrain_drops_at_the_given_distance():
     assert model.geom_friction[model.geom("floor").id][0] == pytest.approx(0.8)
     with pytest.raises(ValueError, match="terrain"):
         Terrain("stairs")
+
+
+def _geom_names(model: mujoco.MjModel) -> set[str]:
+    return {model.geom(i).name for i in range(model.ngeom)}
+
+
+def test_sill_and_rough_are_built_by_build_model_not_a_step():
+    """build_model alone (no twin) gives the relief of the terrain, on a floor at the start's height."""
+    model = build_model(STOCK, Terrain("sill", sill_height=0.05, sill_distance=0.8, friction=0.7))
+    names = _geom_names(model)
+    assert "sill" in names and "platform" not in names
+    assert model.geom_pos[model.geom("floor").id][2] == pytest.approx(0.0)
+    sill = model.geom("sill").id
+    near = model.geom_pos[sill][0] - model.geom_size[sill][0]
+    top = model.geom_pos[sill][2] + model.geom_size[sill][2]
+    assert near == pytest.approx(0.8) and top == pytest.approx(0.05)
+    floor = model.geom("floor").id
+    for field in ("geom_friction", "geom_priority", "geom_contype", "geom_conaffinity"):
+        assert np.array_equal(getattr(model, field)[sill], getattr(model, field)[floor]), field
+    assert model.geom_friction[sill][0] == pytest.approx(0.7)
+    rough = build_model(STOCK, Terrain("rough", rough_height=0.03, seed=1))
+    tiles = [n for n in _geom_names(rough) if n.startswith("rough_")]
+    assert len(tiles) > 100 and "platform" not in _geom_names(rough)
+    tops = [rough.geom_pos[rough.geom(n).id][2] * 2 for n in tiles]
+    assert max(tops) <= 0.03 + 1e-9 and min(tops) > 0.0
+
+
+def test_an_unknown_terrain_kind_is_refused_not_built_as_some_other_ground():
+    with pytest.raises(ValueError, match="terrain must be one of flat, step, rough, sill, got 'ice'"):
+        Terrain("ice")
+    forged = Terrain("step")
+    object.__setattr__(forged, "kind", "ice")  # past the dataclass's own check
+    with pytest.raises(ValueError, match="got 'ice'"):
+        build_model(STOCK, forged)

@@ -29,7 +29,7 @@ def demo(
         "if inside the policy's measured envelope (else its training range), else the paper's stock shape "
         "(0.30,0.2,0.2).")] = None,
     morphology: Morphology = None,
-    terrain: Annotated[str, typer.Option(help="flat or step.")] = "flat",
+    terrain: Annotated[str, typer.Option(help="flat, step, rough or sill (docs/twin.md).")] = "flat",
     allow_extrapolation: Annotated[bool, typer.Option(
         help="Run outside the policy's measured envelope (else its training range).")] = False,
     seed: Seed = DEFAULT_SEED,

@@ -19,7 +19,9 @@ def twin(
     embodiment: Annotated[str | None, typer.Option(
         help="T,F,H in metres (torso, front tibia, hind tibia); default: the stock Mini Cheetah, "
         "0.30,0.195,0.195.")] = None,
-    terrain: Annotated[str, typer.Option(help="flat or step (a step down ahead of the robot).")] = "flat",
+    terrain: Annotated[str, typer.Option(
+        help="flat, step (a step down ahead of the robot), rough (raised tiles ahead) or sill (a bar across "
+        "the path).")] = "flat",
     step_height: Annotated[float, typer.Option(help="Step height (m) for --terrain step.")] = 0.10,
     step_distance: Annotated[float, typer.Option(help="Distance from the start to the step edge (m).")] = 0.5,
     friction: Annotated[float, typer.Option(help="Ground friction coefficient.")] = 1.0,

@@ -17,11 +17,17 @@ def build_in_process(
     seconds: float | None,
     terrain: str = "flat",
     seed: int = 0,
+    twin=None,
     log: Path | None = None,
     log_fn=None,
     config_overrides: dict | None = None,
 ):
-    """(loop, controller, server, recorder) for an in-process run; ``log`` records all traffic."""
+    """(loop, controller, server, recorder) for an in-process run; ``log`` records all traffic.
+
+    The twin is a plain one on ``terrain`` seeded with ``seed``, or ``twin``, a prebuilt
+    :class:`sim_twin.twin.Twin` (a perturbed one: ``eat-deploy eval --perturb``), whose own terrain and
+    seed then hold.
+    """
     import lcm
 
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
@@ -34,7 +40,8 @@ def build_in_process(
     from sim_twin.twin import TWIN_DT, Twin
 
     lc = lcm.LCM("memq://")
-    twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
+    if twin is None:
+        twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
     server = TwinServer(twin, lc)
     recorder = LcmRecorder(log, lc, own_channels=(COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL)) if log else None
     config = ControllerConfig(

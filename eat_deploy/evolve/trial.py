@@ -174,28 +174,20 @@ def run_log_path(trial_dir: Path) -> Path:
 
 
 def training_range(controller: str | None) -> tuple[str, EmbodimentBox] | None:
-    """(policy name, the shapes it was trained on) from its config (``embodiment_range``, or the one
-    ``embodiment`` of a single-shape policy); None when it ignores the shape or cannot be read here."""
-    import json
-
+    """(policy name, the shapes it was trained on): its training range, or the one shape of a single-shape
+    policy, by :func:`eat_deploy.control.safety.embodiment_limits`, the rule ``run``'s own note follows; None
+    when it ignores the shape or cannot be loaded here."""
+    from eat_deploy.control.safety import embodiment_limits
     from eat_deploy.control.setup import default_policy_name
     from eat_deploy.errors import UserError
-    from eat_deploy.policy.base import PolicyError, resolve
+    from eat_deploy.policy.base import load_policy
 
     try:
         name = controller or default_policy_name(walking_only=True)
-        config = json.loads((resolve(name) / "config.json").read_text(encoding="utf-8"))
-    except (UserError, PolicyError, OSError, ValueError):
+        trained = embodiment_limits(load_policy(name))[1]
+    except (UserError, OSError, ValueError, TypeError, IndexError):  # PolicyError is a UserError; a malformed range
         return None
-    rng = config.get("embodiment_range")
-    if rng is None and config.get("embodiment") is not None:
-        rng = [config["embodiment"], config["embodiment"]]
-    if rng is None:
-        return None
-    try:
-        return Path(str(name)).name, EmbodimentBox.of(rng[0], rng[1])
-    except (TypeError, ValueError, IndexError):
-        return None
+    return None if trained is None else (Path(str(name)).name, trained)
 
 
 def start_failure(info: dict) -> str | None:

@@ -1,11 +1,13 @@
 """The reality-gap evaluation: policies in the twin under one perturbation at a time (``eat-deploy eval --perturb``).
 
-Each episode is the robot's own stack, as ``eat-deploy demo`` runs it: a :class:`sim_twin.twin.Twin` behind
-:class:`sim_twin.server.TwinServer` and the :class:`~eat_deploy.control.controller.Controller` in lock step
-over ``memq://`` (:class:`~eat_deploy.control.runners.InProcessLoop`): stand-up, the policy at once
-(``auto_go``), the controller's policy step and safety checks, the controlled stop after ``seconds``.  The
-twin has the Cheetah-Software sensor noise (:class:`sim_twin.twin.SensorNoise`) seeded with ``seed +
-trial``, so trials differ; a rough patch is drawn from the same seed.
+Each episode is the robot's own stack, built as ``eat-deploy demo`` builds it
+(:func:`~eat_deploy.control.in_process.build_in_process`, given the perturbed twin): a
+:class:`sim_twin.twin.Twin` behind :class:`sim_twin.server.TwinServer` and the
+:class:`~eat_deploy.control.controller.Controller` in lock step over ``memq://``
+(:class:`~eat_deploy.control.runners.InProcessLoop`): stand-up, the policy at once (``auto_go``), the
+controller's policy step and safety checks, the controlled stop after ``seconds``.  The twin has the
+Cheetah-Software sensor noise (:class:`sim_twin.twin.SensorNoise`) seeded with ``seed + trial``, so trials
+differ; a rough patch is drawn from the same seed.
 
 A perturbation is ``KEY=VALUE[,KEY=VALUE...]`` (:data:`KEYS`); each key is a parameter of the twin part
 that owns it (latency, actuator gain scales, ground, trunk payload, IMU mounting, encoder offsets,
@@ -173,21 +175,15 @@ def perturbations(perturb: list[str] | None, suite: str | None) -> list[Perturba
 def run_episode(policy, embodiment, perturbation: Perturbation, *, seconds: float, seed: int,
                 allow_extrapolation: bool = False, command=None) -> dict:
     """One episode in a perturbed twin (module docstring): distance, fell, crossed, policy seconds."""
-    import lcm
-
-    from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
+    from eat_deploy.control.in_process import build_in_process
     from eat_deploy.control.modes import Mode
-    from eat_deploy.control.runners import InProcessLoop
     from sim_twin import robot
-    from sim_twin.server import TwinServer
     from sim_twin.twin import TWIN_DT, SensorNoise, Twin
 
     twin = Twin(embodiment, dt=TWIN_DT, noise=SensorNoise(), seed=seed, **perturbation.twin_kwargs(seed))
-    lc = lcm.LCM("memq://")
-    server = TwinServer(twin, lc)
-    config = ControllerConfig(seconds=seconds, auto_go=True, inference_limit_s=None,
-                              allow_extrapolation=allow_extrapolation, command=command)
-    ctrl = Controller(lc, policy, embodiment, config, clock=LockstepClock(config.period))
+    loop, ctrl, server, _ = build_in_process(
+        policy, embodiment, seconds=seconds, twin=twin,
+        config_overrides={"allow_extrapolation": allow_extrapolation, "command": command})
     x0 = float(twin.base_position[0])
     sill = perturbation.sill_far_x
     feet = [twin.model.site(f"{leg}_foot").id for leg in robot.LEGS]
@@ -205,7 +201,7 @@ def run_episode(policy, embodiment, perturbation: Perturbation, *, seconds: floa
             track["crossed"] = True
 
     try:
-        InProcessLoop(server, ctrl).run(on_step=watch)
+        loop.run(on_step=watch)
     finally:
         ctrl.close()
         server.close()

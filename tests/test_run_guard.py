@@ -164,7 +164,11 @@ def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped(tmp_path):
     assert g["takeover_latency_ms"] <= 60.0, g
     events = wire.events[n0:]
     last_run = max(t for t, c, _ in events if c == "eat_run_cmd")
-    after = [(t, m) for t, c, m in events if c == "spi_debug_cmd" and t > last_run + 0.005]
+    # the guard's own commands: after run's last one, leaving out its forwarded copies of run's commands
+    # (forwarding takes a few ms, more on a loaded machine)
+    ran = {tuple(np.float32(m.q_des)) for _, c, m in events if c == "eat_run_cmd"}
+    after = [(t, m) for t, c, m in events
+             if c == "spi_debug_cmd" and t > last_run and tuple(np.float32(m["q_des"])) not in ran]
     gap_ms = (after[0][0] - last_run) * 1e3
     print(f"last eat_run_cmd -> first takeover command on the wire: {gap_ms:.1f} ms")
     assert gap_ms <= 60.0 and np.allclose(after[0][1]["kp_joint"], safety.STAND_KP)

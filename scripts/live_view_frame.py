@@ -77,7 +77,7 @@ def _mul(a, b) -> np.ndarray:
 
 
 def main() -> None:
-    from eat_deploy.control.in_process import build_in_process
+    from eat_deploy.control.in_process import run_logged
     from eat_deploy.policy.base import load_policy
     from eat_deploy.replay.export import export_mcap
     from eat_deploy.replay.reader import scan_log
@@ -94,13 +94,7 @@ def main() -> None:
     e = Embodiment.parse(args.embodiment)
     with tempfile.TemporaryDirectory() as tmp:
         log, mcap = Path(tmp) / "run.lcmlog", Path(tmp) / "run.mcap"
-        loop, ctrl, server, rec = build_in_process(load_policy(args.policy), e, seconds=args.seconds, log=log)
-        try:
-            loop.run()
-        finally:
-            ctrl.close()
-            server.close()
-            rec.close()
+        run_logged(load_policy(args.policy), e, seconds=args.seconds, log=log)
         export_mcap(scan_log(log).events, mcap)
         q_by_name, tf = frame_of(mcap)
     trunk = next(t for t in tf.transforms if t.child_frame_id == "trunk")

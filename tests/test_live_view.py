@@ -27,6 +27,7 @@ import xml.etree.ElementTree as ET
 import lcm
 import numpy as np
 import pytest
+from conftest import NETNS_URL
 from sessions import interrupt_and_wait, wait_for_twin_state
 
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
@@ -35,13 +36,12 @@ websockets = pytest.importorskip("websockets")
 pytest.importorskip("foxglove")
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 
-URL = "udpm://239.255.76.67:7667?ttl=0"
+URL = NETNS_URL
 CLI = [sys.executable, "-m", "eat_deploy.cli"]
 SHAPE = "0.3,0.2,0.2"
 LEGS = ("FR", "FL", "HR", "HL")
 URDF_URI = "package://eat_deploy/mini_cheetah.urdf"
-netns = pytest.mark.skipif(os.environ.get("EAT_NETNS") != "1",
-                           reason="udpm LCM test: run inside the private network namespace (scripts/netns-run ...)")
+netns = pytest.mark.netns
 
 
 # --- a Foxglove WebSocket client ----------------------------------------------------------------------
@@ -309,19 +309,12 @@ def test_live_view_of_run_and_twin_carries_the_lcm_traffic():
 @pytest.fixture(scope="module")
 def run_log(tmp_path_factory):
     """A short controller + twin run in one process over memq, logged by the controller (--log)."""
-    from eat_deploy.control.in_process import build_in_process
+    from eat_deploy.control.in_process import run_logged
     from eat_deploy.policy.base import load_policy
     from sim_twin.embodiment import Embodiment
 
     log = tmp_path_factory.mktemp("logs") / "run.lcmlog"
-    loop, ctrl, server, rec = build_in_process(load_policy("stand"), Embodiment.parse(SHAPE), seconds=0.5, log=log)
-    try:
-        loop.run()
-    finally:
-        ctrl.close()
-        server.close()
-        rec.close()
-    assert ctrl.summary()["exit_code"] == 0
+    assert run_logged(load_policy("stand"), Embodiment.parse(SHAPE), seconds=0.5, log=log)["exit_code"] == 0
     return log
 
 

@@ -45,19 +45,13 @@ def policy_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def run_log(tmp_path_factory, policy_dir) -> Path:
     """A controller + twin run in one process over memq (the controller's own --log recorder)."""
-    from eat_deploy.control.in_process import build_in_process
+    from eat_deploy.control.in_process import run_logged
     from eat_deploy.policy.base import load_policy
     from sim_twin.embodiment import STOCK
 
     log = tmp_path_factory.mktemp("logs") / "run.lcmlog"
-    loop, ctrl, server, rec = build_in_process(load_policy(policy_dir), STOCK, seconds=1.0, log=log)
-    try:
-        loop.run()
-    finally:
-        ctrl.close()
-        server.close()
-        rec.close()
-    assert ctrl.summary()["exit_code"] == 0 and ctrl.summary()["policy_steps"] == 50
+    summary = run_logged(load_policy(policy_dir), STOCK, seconds=1.0, log=log)
+    assert summary["exit_code"] == 0 and summary["policy_steps"] == 50
     return log
 
 
@@ -97,20 +91,14 @@ def test_check_policy_reports_zero_difference(run_log, policy_dir):
 
 def test_check_policy_with_the_bundled_policy_by_its_logged_name(tmp_path):
     """No --policy: the name in the telemetry (a bundled policy) is loaded and re-run."""
-    from eat_deploy.control.in_process import build_in_process
+    from eat_deploy.control.in_process import run_logged
     from eat_deploy.policy.base import bundled_names, load_policy
     from sim_twin.embodiment import STOCK
 
     if "ppo-single" not in bundled_names():
         pytest.skip("ppo-single is not bundled yet")
     log = tmp_path / "bundled.lcmlog"
-    loop, ctrl, server, rec = build_in_process(load_policy("ppo-single"), STOCK, seconds=0.5, log=log)
-    try:
-        loop.run()
-    finally:
-        ctrl.close()
-        server.close()
-        rec.close()
+    run_logged(load_policy("ppo-single"), STOCK, seconds=0.5, log=log)
     r = cli("replay", str(log), "--check-policy", "--json")
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)

@@ -79,6 +79,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         from eat_deploy.control.setup import check_policy_files, parse_embodiment
         from eat_deploy.learning import envelope as env
+        from eat_deploy.learning.evaluate import write_result
 
         folder = check_policy_files(policy)
         if write:
@@ -98,9 +99,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         record = env.envelope_record(res, box, command)
         res["envelope"] = record
         if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "envelope.json").write_text(json.dumps(res, indent=1) + "\n")
-            res["png"] = str(env.plot(res, box, out / "envelope.png"))
+            res["png"] = write_result(res, out, "envelope", lambda r: env.plot(r, box, out / "envelope.png"))["png"]
         if write:
             env.write_envelope(folder / "config.json", record)
         if as_json:

@@ -29,7 +29,6 @@ through the guard on stale state, where the guard answers the silence.
 
 from __future__ import annotations
 
-import collections
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +41,8 @@ from eat_deploy.control import policy_step, safety
 from eat_deploy.control.endings import Endings
 from eat_deploy.control.guard_link import RUN_COMMAND, GuardLink
 from eat_deploy.control.modes import Mode
+from eat_deploy.control.own_commands import WARNING as OWN_WARNING
+from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
@@ -119,8 +120,7 @@ class Controller(Endings):
         self.log = log or (lambda msg: None)
         self.state = StateStore(lc, clock, joint_offsets=self.config.joint_offsets)
         #: our own spi_debug_cmd messages come back (memq, udpm loopback); anything else is a second sender
-        self._sent: collections.deque[bytes] = collections.deque(maxlen=256)
-        self.foreign_commands = 0
+        self.own_commands = OwnCommands(maxlen=256)
         self._cmd_sub = lc.subscribe(COMMAND, self._on_command)
         #: the guard's side (None: --no-guard); its spi_debug_cmd messages are expected, not a second sender
         self.guard = GuardLink(lc, clock) if self.config.guarded else None
@@ -224,12 +224,8 @@ class Controller(Endings):
         if self.guard is not None:  # the guard alone publishes spi_debug_cmd
             self.guard_commands += 1
             return
-        try:
-            self._sent.remove(data)  # one of ours, looped back
-        except ValueError:
-            self.foreign_commands += 1
-            if self.foreign_commands == 1:
-                self.log(f"warning: another process publishes {COMMAND} (the robot obeys whichever came last)")
+        if self.own_commands.heard(data):
+            self.log(OWN_WARNING.format(channel=COMMAND))
 
     # --- external requests --------------------------------------------------------------------------
     @property
@@ -338,9 +334,9 @@ class Controller(Endings):
         self._step_policy(now, wall)
 
     def _step_waiting(self, now: float, fresh: safety.Check) -> None:
-        if self.foreign_commands:
+        if self.own_commands.foreign:
             self.refuse(
-                f"another process is already publishing {COMMAND} ({self.foreign_commands} messages); "
+                f"another process is already publishing {COMMAND} ({self.own_commands.foreign} messages); "
                 "stop it first (GUI debug panel, a second eat-deploy run, a guard: then leave out --no-guard); "
                 "nothing was sent",
             )
@@ -468,7 +464,7 @@ class Controller(Endings):
         else:
             data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12,
                                               kp, kd)
-            self._sent.append(data)
+            self.own_commands.sent(data)
             self.telemetry.publish(COMMAND, data)
         self.commands_sent += 1
 
@@ -566,6 +562,11 @@ class Controller(Endings):
             return 0.0
         end = self._policy_t_last if self._policy_t_last is not None else self._policy_t0
         return float(end - self._policy_t0)
+
+    @property
+    def foreign_commands(self) -> int:
+        """``spi_debug_cmd`` messages heard that this controller did not send (a second sender)."""
+        return self.own_commands.foreign
 
     def summary(self) -> dict:
         """The run's JSON summary (:func:`eat_deploy.control.summary.run_summary`)."""

@@ -31,7 +31,6 @@ target sent (:func:`calibration.joints.command_offsets`).  The log holds every m
 from __future__ import annotations
 
 import bisect
-import collections
 import enum
 import time
 from pathlib import Path
@@ -42,6 +41,8 @@ from calibration.joints import command_offsets
 from eat_deploy.control import safety
 from eat_deploy.control.controller import ControllerConfig
 from eat_deploy.control.modes import EVENT_EXIT
+from eat_deploy.control.own_commands import WARNING as OWN_WARNING
+from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
 from eat_deploy.control.state import COMMAND, LEG_DATA, StateStore
 from eat_deploy.exit_codes import ExitCode
@@ -76,8 +77,7 @@ class Excitation:
         self.log = log or (lambda msg: None)
         self.state = StateStore(lc, clock, joint_offsets=joint_offsets)
         #: our own spi_debug_cmd messages come back (memq, udpm loopback); anything else is a second sender
-        self._sent: collections.deque[bytes] = collections.deque(maxlen=256)
-        self.foreign_commands = 0
+        self.own_commands = OwnCommands(maxlen=256)
         self._cmd_sub = lc.subscribe(COMMAND, self._on_command)
         self.phase = Phase.WAITING
         self.exit_code: ExitCode | None = None
@@ -123,12 +123,8 @@ class Excitation:
             self._cmd_sub = None
 
     def _on_command(self, channel: str, data: bytes) -> None:
-        try:
-            self._sent.remove(data)  # one of ours, looped back
-        except ValueError:
-            self.foreign_commands += 1
-            if self.foreign_commands == 1 and self.phase != Phase.WAITING:
-                self.log(f"warning: another process publishes {COMMAND} (the robot obeys whichever came last)")
+        if self.own_commands.heard(data) and self.phase != Phase.WAITING:
+            self.log(OWN_WARNING.format(channel=COMMAND))
 
     # --- the step ---------------------------------------------------------------------------------
     def step(self, now: float | None = None, scheduled: float | None = None) -> None:
@@ -184,9 +180,10 @@ class Excitation:
         return None if not self.active or t is None else t + RUN.stale_timeout
 
     def _step_waiting(self, now: float, tick: float, fresh: safety.Check) -> None:
-        if self.foreign_commands:
-            return self.refuse(f"another process is already publishing {COMMAND} ({self.foreign_commands} messages): "
-                               "stop it first (a guard, the GUI's debug panel, a run)")
+        if self.own_commands.foreign:
+            return self.refuse(f"another process is already publishing {COMMAND} "
+                               f"({self.own_commands.foreign} messages): stop it first (a guard, the GUI's debug "
+                               "panel, a run)")
         if self.watch is not None:
             self.watch.poll()
             if (why := self.watch.second_publisher(LEG_DATA)) is not None:
@@ -281,7 +278,7 @@ class Excitation:
         q_wire = command_offsets(q, self.joint_offsets) if self.joint_offsets is not None else q
         data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12,
                                           kp, kd)
-        self._sent.append(data)
+        self.own_commands.sent(data)
         self.lc.publish(COMMAND, data)
         if self.recorder is not None:
             self.recorder.write(COMMAND, data)
@@ -293,7 +290,7 @@ class Excitation:
                 "stop_reason": self.stop_reason, "safety_event": self.safety_event, "commands": self.commands,
                 "sent": self.sent, "move_s": round(self.move_s, 3),
                 "damped_at_once": bool(self.stop is not None and self.stop.damped_at_once),
-                "joint_offsets": self.joint_offsets is not None, "foreign_commands": self.foreign_commands,
+                "joint_offsets": self.joint_offsets is not None, "foreign_commands": self.own_commands.foreign,
                 "seconds": round(self.times[-1] + PERIOD_S, 3)}
 
 

@@ -51,6 +51,18 @@ def build_in_process(
     return InProcessLoop(server, ctrl), ctrl, server, recorder
 
 
+def run_logged(policy, embodiment, *, seconds: float, log: Path, **kw) -> dict:
+    """Build, run to its end and close an in-process run that records all traffic to ``log``; the summary."""
+    loop, ctrl, server, recorder = build_in_process(policy, embodiment, seconds=seconds, log=log, **kw)
+    try:
+        loop.run()
+    finally:
+        ctrl.close()
+        server.close()
+        recorder.close()
+    return ctrl.summary()
+
+
 def twin_summary(ctrl, server, wall_s: float) -> dict:
     """The controller's summary plus what the twin saw: ``twin_fell`` (and ``fell`` if either fell)."""
     summary = ctrl.summary()

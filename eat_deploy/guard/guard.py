@@ -21,7 +21,6 @@ Modes (``eat_guard_status_t``):
 
 from __future__ import annotations
 
-import collections
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,6 +30,8 @@ import numpy as np
 
 from calibration.joints import apply_offsets, command_offsets
 from eat_deploy.control import safety
+from eat_deploy.control.own_commands import WARNING as OWN_WARNING
+from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.soft_stop import SoftStop
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, StateStore
 from eat_deploy.exit_codes import ExitCode
@@ -118,7 +119,6 @@ class Guard:
         self.rate_limited = 0
         self.ignored = 0
         self.malformed_commands = 0
-        self.foreign_commands = 0
         self.published = 0
         self.senders = 0
         self.forward_ms: list[float] = []
@@ -132,7 +132,7 @@ class Guard:
         self._origin: np.ndarray | None = None
         # the first fault seen in a state message since the last tick: (reason, detail, time)
         self._state_fault: tuple[Reason, str, float] | None = None
-        self._sent: collections.deque[bytes] = collections.deque(maxlen=64)
+        self.own_commands = OwnCommands(maxlen=64)
         self._next_publish = 0.0
         self._next_status = 0.0
         self._ending: Reason | None = None
@@ -192,12 +192,8 @@ class Guard:
             self._state_fault = (Reason.TILT, tilt.detail, now)
 
     def _on_spi_command(self, channel: str, data: bytes) -> None:
-        try:
-            self._sent.remove(data)  # one of ours, looped back
-        except ValueError:
-            self.foreign_commands += 1
-            if self.foreign_commands == 1 and self.mode != Mode.STARTING:
-                self.log(f"warning: another process publishes {COMMAND} (the robot obeys whichever came last)")
+        if self.own_commands.heard(data) and self.mode != Mode.STARTING:
+            self.log(OWN_WARNING.format(channel=COMMAND))
 
     def _on_run_command(self, channel: str, data: bytes) -> None:
         now, wall = self.clock(), time.perf_counter()
@@ -330,8 +326,8 @@ class Guard:
             self._publish_status(now)
 
     def _tick_starting(self, now: float) -> None:
-        if self.foreign_commands:
-            return self._refuse(f"another process already publishes {COMMAND} ({self.foreign_commands} messages): "
+        if self.own_commands.foreign:
+            return self._refuse(f"another process already publishes {COMMAND} ({self.own_commands.foreign} messages): "
                                 "stop it first (a run without the guard, the GUI's debug panel, a second guard)")
         fresh = safety.check_staleness(now, self.state.state_received_at(), self.config.stale_timeout)
         if fresh.ok and now - self.t_start >= START_LISTEN_S - 1e-9:
@@ -414,7 +410,7 @@ class Guard:
         q_wire = q_true if self.config.joint_offsets is None else command_offsets(q_true, self.config.joint_offsets)
         data = encode_leg_control_command(_ZERO12, _ZERO12, q_wire, _ZERO12, _ZERO12, _ZERO12, _ZERO12, _ZERO12,
                                           kp, kd)
-        self._sent.append(data)
+        self.own_commands.sent(data)
         self.lc.publish(COMMAND, data)
         self.published += 1
 
@@ -489,7 +485,7 @@ class Guard:
             "forward_latency_p99_ms": pct(99),
             "forward_latency_max_ms": round(max(ms), 4) if ms else None,
             "published": self.published,
-            "foreign_commands": self.foreign_commands,
+            "foreign_commands": self.own_commands.foreign,
             "malformed_commands": self.malformed_commands,
             "malformed_packets": dict(self.state.malformed),
             "gamepad_checked": self.config.gamepad,

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eat_deploy.learning.evaluate import save_figure
 from sim_twin.embodiment import FIELDS, STOCK, Embodiment, EmbodimentBox, EmbodimentError
 
 #: the clean fall-rate target of the issue (EAT falls <= 2 % clean): a cell above it is outside the envelope
@@ -245,9 +246,4 @@ def plot(result: dict, box: EmbodimentBox | None, out: Path) -> Path:
     ax.set_title(f"{Path(result['policy']).name}: fall rate per cell, {p['setting']}, {p['episodes_per_cell']} "
                  f"episodes x {p['seconds']:g} s; {where}", fontsize=8)
     fig.colorbar(im, ax=ax, fraction=0.02, pad=0.01)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

@@ -244,6 +244,13 @@ def heatmap(res: dict, out: Path, title: str = "") -> Path:
     cond = "noisy" if res.get("noisy") else "clean"
     fig.suptitle(title or f"return per embodiment ({res['grid']}, {cond}, {res['trials']} trial(s) x "
                           f"{res['agents']} agents; yellow: best)", fontsize=9)
+    return save_figure(fig, out)
+
+
+def save_figure(fig, out: Path) -> Path:
+    """Lay out, write (creating the folder) and close a matplotlib figure: every evaluation plot's last step."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -252,9 +259,13 @@ def heatmap(res: dict, out: Path, title: str = "") -> Path:
     return out
 
 
-def write_outputs(res: dict, out_dir: Path) -> dict:
+def write_result(res: dict, out_dir: Path, name: str, plot) -> dict:
+    """``name``.json and the ``plot(res, path)`` PNG under ``out_dir``; where they went."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "eval.json").write_text(json.dumps(res, indent=1) + "\n")
-    png = heatmap(res, out_dir / "heatmap.png")
-    return {"json": str(out_dir / "eval.json"), "png": str(png)}
+    (out_dir / f"{name}.json").write_text(json.dumps(res, indent=1) + "\n")
+    return {"json": str(out_dir / f"{name}.json"), "png": str(plot(res))}
+
+
+def write_outputs(res: dict, out_dir: Path) -> dict:
+    return write_result(res, out_dir, "eval", lambda r: heatmap(r, Path(out_dir) / "heatmap.png"))

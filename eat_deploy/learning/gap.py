@@ -25,7 +25,6 @@ no latency, nominal gains, no sensor offsets, ground truth, flat ground).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from eat_deploy.errors import UserError
+from eat_deploy.learning.evaluate import save_figure, write_result
 
 #: key -> (lo, hi, what) for numbers; key -> choices for words
 NUMBERS: dict[str, tuple[float, float, str]] = {
@@ -333,20 +333,11 @@ def bars(res: dict, out: Path) -> Path:
     e = ",".join(f"{v:g}" for v in res["embodiment"])
     ax.set_title(f"reality gap in the twin: shape ({e}), {res['trials']} trial(s) x {res['seconds']:g} s per bar",
                  fontsize=9)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def write_gap_outputs(res: dict, out_dir: Path) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "gap.json").write_text(json.dumps(res, indent=1) + "\n")
-    png = bars(res, out_dir / "gap.png")
-    return {"json": str(out_dir / "gap.json"), "png": str(png)}
+    return write_result(res, out_dir, "gap", lambda r: bars(r, Path(out_dir) / "gap.png"))
 
 
 def table(res: dict) -> str:

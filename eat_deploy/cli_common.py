@@ -43,6 +43,16 @@ EmbodimentText = Annotated[str | None, typer.Option(
 Command = Annotated[str | None, typer.Option(
     "--command", help="vx,vy,yaw: the fixed velocity command (m/s, m/s, rad/s) of a command-conditioned policy, "
     "inside its training range (default 0.5,0,0).")]
+def _velocity_source(value: str) -> str:
+    if value not in ("own", "robot"):
+        raise typer.BadParameter(f"{value!r} is not one of own, robot")
+    return value
+
+
+Velocity = Annotated[str, typer.Option(
+    "--velocity", callback=_velocity_source, help="What the policy observes as its base velocity: own (the "
+    "contact-aided estimate from leg_control_data and microstrain, docs/twin.md) or robot (state_estimator: on a "
+    "real Mini Cheetah about zero while walking).")]
 Morphology = Annotated[Path | None, typer.Option(
     "--morphology", help="Morphology record (JSON with an 'embodiment' key, from eat-deploy calibrate morphology).")]
 
@@ -61,3 +71,31 @@ def parse_command(text: str | None) -> tuple[float, float, float] | None:
         return check_command(values)
     except ValueError as exc:
         raise UserError(f"--command {text}: {exc}") from None
+
+
+def default_command_group(default: str):
+    """A typer group class whose ``default`` command takes the arguments when the first word is not one of
+    its subcommands: ``eat-deploy replay LOG ...`` stays what it was beside ``eat-deploy replay estimate LOG``.
+
+    The default runs under the group's own name (its usage reads ``eat-deploy replay [OPTIONS] LOG``), and
+    ``--help`` alone shows the default's help, which should name the subcommands.  Register the default as a
+    hidden command named ``default`` (which then also works by its name).
+    """
+    from typer.core import TyperGroup
+
+    class DefaultCommandGroup(TyperGroup):
+        def parse_args(self, ctx, args: list[str]) -> list[str]:
+            if args and args[0] in self.commands:
+                return super().parse_args(ctx, args)
+            ctx.default_args = list(args)  # read back in invoke
+            return []
+
+        def invoke(self, ctx):
+            args = getattr(ctx, "default_args", None)
+            if args is None:
+                return super().invoke(ctx)
+            cmd = self.commands[default]
+            with cmd.make_context(ctx.info_name, args, parent=ctx.parent) as sub:
+                return cmd.invoke(sub)
+
+    return DefaultCommandGroup

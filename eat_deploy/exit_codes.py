@@ -25,6 +25,7 @@ class ExitCode(enum.IntEnum):
     POLICY_DIFFERS = 9
     NOTHING_TO_COMPARE = 10
     TAKEOVER = 11
+    STALE_IMU = 12
     INTERRUPTED = 130
 
     @property
@@ -52,5 +53,7 @@ MEANINGS: dict[ExitCode, str] = {
     ExitCode.NOTHING_TO_COMPARE: "replay --check-policy or --twin: the log holds nothing to compare",
     ExitCode.TAKEOVER: "guard: took over with a soft stop (the reason is in --json and eat_guard_status); run: "
                        "stopped because the guard took over",
+    ExitCode.STALE_IMU: "run and demo: the IMU stream (microstrain) went stale (older than 50 ms) during the run: the "
+                        "own velocity estimate has no IMU",
     ExitCode.INTERRUPTED: "Ctrl-C or SIGTERM (run and demo: after the soft stop and damping)",
 }

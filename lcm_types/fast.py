@@ -55,6 +55,7 @@ __all__ = [
     "decode_state_estimator",
     "encode_leg_control_command",
     "encode_leg_control_data",
+    "decode_microstrain",
     "encode_microstrain",
     "encode_microstrain_sample",
     "encode_state_estimator",
@@ -241,6 +242,18 @@ def decode_state_estimator(data: bytes | bytearray | memoryview) -> dict[str, np
     out = {name: flat[3 * i : 3 * i + 3] for i, name in enumerate(STATE_ESTIMATOR_FIELDS[:6])}
     out["quat"] = flat[18:22]
     return out
+
+
+def decode_microstrain(data: bytes | bytearray | memoryview) -> dict[str, np.ndarray]:
+    """Decode an encoded ``microstrain_lcmt`` into ``{field: np.float32 array}`` (quat (4,), rpy, omega, acc (3,)).
+
+    The packet counters are left out. Raises ``ValueError`` if the length is not 76 bytes or the fingerprint
+    does not match.
+    """
+    if len(data) != MICROSTRAIN_SIZE or data[:8] != _FP_MICROSTRAIN:
+        raise _decode_error(data, _FP_MICROSTRAIN, MICROSTRAIN_SIZE, "microstrain_lcmt")
+    flat = np.frombuffer(data, _BE_F4, count=13, offset=8).astype(np.float32)
+    return {"quat": flat[0:4], "rpy": flat[4:7], "omega": flat[7:10], "acc": flat[10:13]}
 
 
 def _benchmark(number: int = 50_000) -> None:  # pragma: no cover - manual tool

@@ -48,6 +48,7 @@ from sim_twin import randomization as rnd
 from sim_twin.actuation import NativePD, joint_torque
 from sim_twin.embodiment import PAPER_STOCK, Embodiment
 from sim_twin.model import TRUNK_GEOM, build_model
+from sim_twin.own_estimator import OwnEstimator
 from sim_twin.policy_io import (
     ACT_DIM,
     ACTION_CLIP,
@@ -154,8 +155,9 @@ class EnvConfig:
     obs_layout: str = "v1"
     contact_margin: float = 0.004  # foot sphere within this of the ground counts as contact [m]
     nthread: int = 2
-    #: the policy's base linear velocity: "cheater" (ground truth) or "robot" (the robot's estimator,
-    #: sim_twin.estimator, updated every physics step from the IMU and joints; docs/twin.md)
+    #: the policy's base linear velocity: "cheater" (ground truth), "robot" (the robot's estimator,
+    #: sim_twin.estimator) or "own" (the contact-aided estimate eat-deploy run computes, sim_twin.own_estimator),
+    #: the last two updated every physics step from the IMU and joints (docs/twin.md)
     estimator: str = "cheater"
     # --- task v2 (EnvConfig.v2()); these defaults are task v1, the bundled experts' ---
     #: PD in MuJoCo's actuators (NativePD), one batched rollout call per policy step
@@ -192,6 +194,8 @@ class EnvConfig:
 
 
 TASKS = ("v1", "v2")
+#: what the policy observes as its base linear velocity (EnvConfig.estimator)
+ESTIMATORS = ("cheater", "robot", "own")
 
 
 def task(name: str = "v1") -> tuple[EnvConfig, Randomization]:
@@ -499,10 +503,14 @@ class LeggedEnv:
 
     # --- the robot's state estimator (sim_twin.estimator) ---------------------------------------
     def _init_estimator(self) -> None:
-        kind = robot_estimator.check_kind(self.cfg.estimator)
+        kind = self.cfg.estimator
+        if kind not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {kind!r}")
         self.estimator = (None if kind == "cheater" else
+                          OwnEstimator(self._hips, self._shanks, dt=self.cfg.dt) if kind == "own" else
                           robot_estimator.StateEstimator(self._hips, self._shanks, dt=self.cfg.dt,
                                                          legs_one_tick_late=False))
+        self._own = kind == "own"
         self.imu_noise = SensorNoise()
 
     def _reset_estimator(self, ids: np.ndarray) -> None:
@@ -510,18 +518,22 @@ class LeggedEnv:
         if self.estimator is not None:
             self.estimator.reset(ids)
 
-    def _imu_reading(self, v_before: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The IMU sample after a physics step (quat w, x, y, z; gyro; accelerometer, body frame).
+    def _imu_reading(self, v_before: np.ndarray, qpos: np.ndarray | None = None,
+                     qvel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The IMU sample after a physics step (quat w, x, y, z; gyro; accelerometer, body frame), from the
+        state rows (or the given ``qpos``, ``qvel`` of a recorded substep).
 
         The accelerometer reads the step's acceleration minus gravity, (v - v_before) / dt, exact for
         MuJoCo's integration; noise is the twin's ``SensorNoise`` times ``obs_noise``.
         """
-        quat = self.qpos[:, 3:7].copy()
+        qpos = self.qpos if qpos is None else qpos
+        qvel = self.qvel if qvel is None else qvel
+        quat = qpos[:, 3:7].copy()
         rot = _quat_to_mat(quat)
-        a_world = (self.qvel[:, :3] - v_before) / self.cfg.dt
+        a_world = (qvel[:, :3] - v_before) / self.cfg.dt
         a_world[:, 2] += robot_estimator.GRAVITY
         acc = np.einsum("nji,nj->ni", rot, a_world)
-        gyro = self.qvel[:, 3:6].copy()
+        gyro = qvel[:, 3:6].copy()
         level, noise = self.cfg.obs_noise, self.imu_noise
         if level > 0:
             n = self.num_envs
@@ -531,11 +543,23 @@ class LeggedEnv:
             acc += self.rng.normal(0.0, level * noise.acc, (n, 3))
         return quat, gyro, acc
 
-    def _estimator_substep(self, v_before: np.ndarray | None) -> None:
-        """One estimator update from the IMU and joints after a physics step (nothing in cheater mode)."""
-        if self.estimator is not None:
-            quat, gyro, acc = self._imu_reading(v_before)
-            self.estimator.update(quat, gyro, acc, self.qpos[:, 7:], self.qvel[:, 6:])
+    def _estimator_substep(self, v_before: np.ndarray | None, target: np.ndarray | None = None,
+                           qpos: np.ndarray | None = None, qvel: np.ndarray | None = None) -> None:
+        """One estimator update from the IMU and joints after a physics step (nothing in cheater mode).
+
+        The own estimate also reads ``tau_est`` as the robot computes it: the nominal gains' PD on the
+        substep's PD ``target`` and the encoder readings (joint offsets included), whatever the joints apply."""
+        if self.estimator is None:
+            return
+        qpos = self.qpos if qpos is None else qpos
+        qvel = self.qvel if qvel is None else qvel
+        quat, gyro, acc = self._imu_reading(v_before, qpos, qvel)
+        q, qd = qpos[:, 7:], qvel[:, 6:]
+        if not self._own:
+            self.estimator.update(quat, gyro, acc, q, qd)
+            return
+        q = q + self.joint_offset
+        self.estimator.update_joints(quat, gyro, acc, q, qd, self.kp * (target - q) - self.kd * qd)
 
     def _estimated_base_lin_vel(self, s: dict) -> np.ndarray:
         """What the policy observes as body-frame linear velocity: the estimate, or ground truth."""
@@ -571,7 +595,7 @@ class LeggedEnv:
                 self.ctrl_log.append(tau)
             v_before = self.qvel[:, :3].copy() if self.estimator is not None else None
             self.batch.step()
-            self._estimator_substep(v_before)
+            self._estimator_substep(v_before, target)
         self.torques = tau
 
     def _physics_native(self, q_des: np.ndarray) -> None:
@@ -593,6 +617,14 @@ class LeggedEnv:
             self.ctrl_log.extend(np.array(seq[:, k]) for k in range(cfg.decimation))
         if self.estimator is None:
             self.batch.rollout(cfg.decimation, control=seq, record=())
+        elif self._own:  # an observer only: one rollout, then the estimator over the recorded substeps
+            v_before = self.qvel[:, :3].copy()
+            rec = self.batch.rollout(cfg.decimation, control=seq, record=("qpos", "qvel"))
+            for k in range(cfg.decimation):
+                qpos, qvel = rec["qpos"][:, k], rec["qvel"][:, k]
+                target = q_des if self.latency_depth == 1 else self._substep_targets(k)
+                self._estimator_substep(v_before, target, qpos, qvel)
+                v_before = qvel[:, :3]
         else:
             for k in range(cfg.decimation):
                 self.ctrl[:] = seq[:, k]

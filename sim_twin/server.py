@@ -125,6 +125,8 @@ class TwinServer:
         self._turn_callbacks: list[Callable[[], None]] = []
         #: called as ``observer(channel, data)`` after every message the twin publishes (a live view)
         self.observers: list[Callable[[str, bytes], None]] = []
+        #: channels the twin stops publishing (a fault: a dead sensor, e.g. ``microstrain`` while the legs go on)
+        self.muted: set[str] = set()
 
     def _set_rates(self) -> None:
         dt = self.twin.dt
@@ -147,6 +149,8 @@ class TwinServer:
 
     # --- publishing -----------------------------------------------------------------
     def _publish(self, channel: str, data: bytes) -> None:
+        if channel in self.muted:
+            return
         self.lc.publish(channel, data)
         self.stats.published += 1
         if self._log is not None:

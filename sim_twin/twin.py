@@ -42,9 +42,9 @@ FALL_TILT = 1.0
 TWIN_DT = 0.00025
 #: the robot's controller / SPI tick [s]: commands are taken and the torque window refreshed
 CONTROL_TICK = 0.002
-#: what ``state_estimator`` carries unless told otherwise (docs/twin.md: the bundled policies were
-#: trained on ground truth)
-DEFAULT_ESTIMATOR = "cheater"
+#: what ``state_estimator`` carries unless told otherwise: what the robot publishes (docs/twin.md); ``run``
+#: observes its own velocity estimate, not this one
+DEFAULT_ESTIMATOR = "robot"
 
 
 @dataclass
@@ -320,7 +320,7 @@ class Twin:
             p=np.array(p),
             v=np.array(v),
             tau_est=tau_est,
-            position=self._unyaw_rot @ d.qpos[:3] - self._pos0,
+            position=self.true_position(),
             v_world=v_world,
             v_body=rot.T @ v_world,
             rpy=quat_to_rpy(quat),
@@ -366,6 +366,10 @@ class Twin:
     def base_position(self) -> np.ndarray:
         """World position of the trunk (ground truth, not yaw-zeroed)."""
         return self.data.qpos[:3].copy()
+
+    def true_position(self) -> np.ndarray:
+        """Ground truth in the estimator's frame: the trunk's position from the start point, start yaw zeroed [m]."""
+        return self._unyaw_rot @ self.data.qpos[:3] - self._pos0
 
     def trunk_contact(self) -> bool:
         d = self.data

@@ -21,13 +21,13 @@ from eat_deploy.control.controller import Controller, ControllerConfig, Lockstep
 from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.runners import run_realtime
 from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
+from eat_deploy.control.state import COMMAND, GAMEPAD, IMU, LEG_DATA, OWN_ESTIMATE, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.policy.stand import StandPolicy
 from eat_deploy.realtime import set_realtime_priority
 from lcm_types import eat_telemetry_t, gamepad_lcmt, leg_control_data_lcmt, state_estimator_lcmt
-from lcm_types.fast import decode_leg_control_command
+from lcm_types.fast import decode_leg_control_command, encode_microstrain
 from sim_twin import robot
 from sim_twin.embodiment import STOCK, Embodiment
 
@@ -227,7 +227,7 @@ def test_malformed_packets_on_every_channel_are_counted_and_ignored():
         GAMEPAD: gamepad_lcmt().encode(),
     }
     wrong = state_estimator_lcmt().encode()  # a valid message of another type
-    sent = dict.fromkeys((LEG_DATA, STATE_ESTIMATOR, GAMEPAD, TWIN_STATUS), 0)
+    sent = dict.fromkeys((LEG_DATA, STATE_ESTIMATOR, IMU, GAMEPAD, TWIN_STATUS), 0)
     nan_data = leg_control_data_lcmt()
     nan_data.q = [float("nan")] * 12
 
@@ -242,6 +242,8 @@ def test_malformed_packets_on_every_channel_are_counted_and_ignored():
             ]
             if ch == LEG_DATA:
                 packets.append(nan_data.encode())  # decodes, but not a state
+            if ch == IMU:
+                packets.append(encode_microstrain([1.0, 0.0, 0.0, 0.0], [0.0] * 3, [np.nan] * 3, [0.0, 0.0, 9.8], 1, 0))
             for p in packets:
                 lc.publish(ch, p)
                 sent[ch] += 1
@@ -355,7 +357,7 @@ def test_realtime_watchdog_damps_within_60_ms_of_the_last_state():
         last_state[0] = time.monotonic()
         lc_ctrl.publish(c, d)
 
-    for ch in (LEG_DATA, STATE_ESTIMATOR):
+    for ch in (LEG_DATA, STATE_ESTIMATOR, IMU):
         lc_twin.subscribe(ch, fwd)
 
     def on_cmd(c, d):
@@ -517,8 +519,10 @@ def test_slow_inference_trips_in_wall_clock_runs():
     assert wire.damping()
 
 
-def test_observation_is_built_from_the_right_fields():
-    """Decode the robot's messages independently (generated classes) and rebuild each observation."""
+@pytest.mark.parametrize("velocity", ["robot", "own"])
+def test_observation_is_built_from_the_right_fields(velocity):
+    """Decode the robot's messages independently (generated classes) and rebuild each observation; the
+    velocity block is state_estimator's (``--velocity robot``) or the own estimate published on eat_estimate."""
     from eat_deploy.policy.expert import ExpertPolicy
     from sim_twin.policy_io import build_observation, projected_gravity
 
@@ -528,10 +532,11 @@ def test_observation_is_built_from_the_right_fields():
         (rng.normal(0, 0.1, (12, 32)).astype(np.float32), np.zeros(12, np.float32)),
     ]
     policy = ExpertPolicy(layers, {"kind": "expert-mlp"}, name="rnd")
-    loop, ctrl, server, wire = make(policy, seconds=1.0)
+    loop, ctrl, server, wire = make(policy, seconds=1.0, velocity=velocity)
     latest = {}
     ctrl.lc.subscribe(LEG_DATA, lambda c, d: latest.__setitem__("leg", leg_control_data_lcmt.decode(d)))
     ctrl.lc.subscribe(STATE_ESTIMATOR, lambda c, d: latest.__setitem__("se", state_estimator_lcmt.decode(d)))
+    ctrl.lc.subscribe(OWN_ESTIMATE, lambda c, d: latest.__setitem__("own", state_estimator_lcmt.decode(d)))
     expected, last_action = [], np.zeros(12)
     while not ctrl.done:
         loop.step()
@@ -541,7 +546,7 @@ def test_observation_is_built_from_the_right_fields():
         if t.mode == Mode.POLICY:
             leg, se = latest["leg"], latest["se"]
             obs = build_observation(
-                np.array(se.vBody),
+                np.array((se if velocity == "robot" else latest["own"]).vBody),
                 np.array(se.omegaBody),
                 projected_gravity(np.array(se.quat)),
                 np.array(leg.q),

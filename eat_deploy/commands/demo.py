@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_SEED, Command, Json, Log, Morphology, Seed, parse_command
+from eat_deploy.cli_common import DEFAULT_SEED, Command, Json, Log, Morphology, Seed, Velocity, parse_command
 from eat_deploy.errors import UserError
 from eat_deploy.paths import check_writable
 
@@ -37,6 +37,7 @@ def demo(
     json_out: Json = False,
     quiet: Annotated[bool, typer.Option(help="No live dashboard.")] = False,
     command: Command = None,
+    velocity: Velocity = "own",
 ) -> None:
     """Twin + controller in one process (memq://, lock-step): stand up, run the policy, report distance."""
     from rich.console import Console
@@ -61,7 +62,7 @@ def demo(
     loop, ctrl, server, recorder = build_in_process(
         pol, e, seconds=seconds, terrain=terrain, seed=seed, log=log,
         log_fn=lambda m: console.print(m),  # stderr: the --json object alone is on stdout
-        config_overrides={"allow_extrapolation": allow_extrapolation, "command": fixed},
+        config_overrides={"allow_extrapolation": allow_extrapolation, "command": fixed, "velocity": velocity},
     )
     dash = Dashboard(console) if not (quiet or json_out) and console.is_terminal else None
     t0 = time.perf_counter()

@@ -24,6 +24,7 @@ from eat_deploy.cli_common import (
     Log,
     Morphology,
     RtPriority,
+    Velocity,
     parse_command,
 )
 from eat_deploy.errors import UserError
@@ -65,6 +66,7 @@ def run(
         "--no-gamepad", help="Do not steer a command-conditioned policy from the gamepad: walk at --command "
         "instead (without it, run refuses to start such a policy when no gamepad stream arrives).")] = False,
     command: Command = None,
+    velocity: Velocity = "own",
     foxglove: FoxgloveFlag = False,
     foxglove_port: FoxglovePort = DEFAULT_PORT,
     foxglove_host: FoxgloveHost = DEFAULT_HOST,
@@ -129,7 +131,7 @@ def run(
     config = ControllerConfig(
         seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation,
         joint_offsets=offsets if offsets.any() else None, guarded=not no_guard, radius=radius,
-        command=fixed, steer=not no_gamepad,
+        command=fixed, steer=not no_gamepad, velocity=velocity,
     )
     if lockstep:
         config.inference_limit_s = None  # simulated time waits for the policy

@@ -48,9 +48,9 @@ def twin(
         "refused: a warning and normal priority. 0: normal. Keeps the 2 ms publishing steady on a loaded "
         "computer.")] = DEFAULT_RT_PRIORITY,
     robot_estimate: Annotated[bool, typer.Option(
-        "--robot-estimate/--cheater", help="state_estimator carries the robot's own estimate (sim_twin.estimator) "
-        "or ground truth (cheater mode, the default until the policies are retrained on the estimate; "
-        "docs/twin.md).")] = False,
+        "--robot-estimate/--cheater", help="state_estimator carries what the robot publishes, its own estimator's "
+        "output (the default: about zero velocity while walking), or ground truth (cheater mode; docs/twin.md). "
+        "run observes its own velocity estimate either way.")] = True,
     allow_network: Annotated[bool, typer.Option(
         "--allow-network", help="Allow a udpm URL with ttl > 0 (the twin's fake robot state then leaves this "
         "host, where a robot's controller could take it for the robot).")] = False,
@@ -149,7 +149,8 @@ def twin(
     result = {"embodiment": e.to_list(), "terrain": terrain, "pacing": pacing, "estimator": sim.estimator,
               "sim_time_s": round(sim.time, 4),
               "commands": server.stats.commands, "bad_commands": server.stats.bad_commands,
-              "fallen": bool(sim.fallen()), "log": str(log) if log else None}
+              "fallen": bool(sim.fallen()), "true_position_m": [round(float(v), 4) for v in sim.true_position()[:2]],
+              "log": str(log) if log else None}
     if json_out:
         print(json.dumps(result), flush=True)
     elif not quiet:

@@ -36,7 +36,7 @@ import numpy as np
 from eat_deploy.control.controller import Controller, ControllerConfig
 from eat_deploy.control.modes import Mode
 from eat_deploy.control.runners import run_realtime
-from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
+from eat_deploy.control.state import COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.realtime import set_realtime_priority
 from sim_twin import lcm_io
 from sim_twin.embodiment import STOCK, Embodiment
@@ -92,7 +92,7 @@ def measure_loop(
     policy = policy or load_policy("stand")
     e = embodiment or Embodiment.from_sequence(getattr(policy, "config", {}).get("embodiment", STOCK.to_list()))
     lc_twin, lc_ctrl = lcm.LCM("memq://"), lcm.LCM("memq://")
-    for ch in (LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS):
+    for ch in (LEG_DATA, STATE_ESTIMATOR, IMU, TWIN_STATUS):
         lc_twin.subscribe(ch, lambda c, d: lc_ctrl.publish(c, d))
     lc_ctrl.subscribe(COMMAND, lambda c, d: lc_twin.publish(c, d))
     old_switch = sys.getswitchinterval()

@@ -3,7 +3,8 @@
 The sequence (one :class:`Controller`, driven one step at a time by a runner,
 :mod:`eat_deploy.control.runners`):
 
-1. **waiting**: nothing is sent until fresh ``leg_control_data`` *and* ``state_estimator`` arrive
+1. **waiting**: nothing is sent until fresh ``leg_control_data`` *and* ``state_estimator`` (and, for the own
+   velocity estimate, ``microstrain``) arrive
    and, through the guard (``ControllerConfig.guarded``), an ``eat_guard_status`` in mode *waiting*;
    none within ``wait_timeout`` -> refuse (exit 3).  A tilted robot is refused too (exit 3), and so
    are two publishers of the state (a :class:`sim_twin.lcm_net.PublisherWatch`, udpm only).
@@ -21,7 +22,13 @@ The sequence (one :class:`Controller`, driven one step at a time by a runner,
    (:mod:`eat_deploy.control.endings`).  Every safety event, the end of ``--seconds``, a gamepad stop
    (B/Back) and Ctrl-C all end here.
 
-Through phases 2-4 every step checks staleness (50 ms), tilt and joint speed (and the guard's status);
+The policy's base velocity is the controller's own contact-aided estimate (``ControllerConfig.velocity``
+"own": :mod:`sim_twin.own_estimator`, updated on every ``leg_control_data`` with the latest ``microstrain``
+sample and published on ``eat_estimate`` with each command), or the robot's ``state_estimator``
+("robot", ``--velocity robot``).  ``distance_m`` comes from the same source.
+
+Through phases 2-4 every step checks staleness (50 ms; the IMU's too with the own estimate), tilt and joint
+speed (and the guard's status);
 between steps the runner calls :meth:`Controller.watchdog` at the instant the state would become stale.
 The sender never goes silent without damping (the stock robot holds the last command forever), except
 through the guard on stale state, where the guard answers the silence.
@@ -46,22 +53,25 @@ from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
-from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, StateStore
+from eat_deploy.control.state import COMMAND, GAMEPAD, IMU, LEG_DATA, OWN_ESTIMATE, StateStore
 from eat_deploy.control.steering import STALE_S as STICKS_STALE_S
 from eat_deploy.control.steering import Steering
 from eat_deploy.control.summary import EventRecord, Stats, run_summary
 from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.policy.base import PolicyError
-from lcm_types.fast import encode_leg_control_command
+from lcm_types.fast import encode_leg_control_command, encode_state_estimator
 from sim_twin import robot
 from sim_twin.embodiment import Embodiment
+from sim_twin.own_estimator import StreamEstimate
 from sim_twin.policy_io import FORWARD_COMMAND
 
 PERIOD_S = 0.02
 #: a step whose command goes out more than half a period late is a deadline miss
 MISS_LATENESS_S = PERIOD_S / 2
 _ZERO12 = np.zeros(robot.NUM_JOINTS)
+#: where the policy's base linear velocity comes from: the controller's own estimate, or the robot's state_estimator
+VELOCITY_SOURCES = ("own", "robot")
 
 
 @dataclass
@@ -94,6 +104,9 @@ class ControllerConfig:
     command: tuple[float, float, float] | None = None
     #: a command-conditioned policy is steered by the gamepad's sticks (False: ``--no-gamepad``, the fixed command)
     steer: bool = False
+    #: the policy's base linear velocity and distance_m: "own" (contact-aided, from leg_control_data and
+    #: microstrain) or "robot" (state_estimator, ``--velocity robot``)
+    velocity: str = "own"
 
 
 class Controller(Endings):
@@ -118,7 +131,12 @@ class Controller(Endings):
         self.recorder = recorder
         #: where the controller says what it does (one line per message)
         self.log = log or (lambda msg: None)
-        self.state = StateStore(lc, clock, joint_offsets=self.config.joint_offsets)
+        if self.config.velocity not in VELOCITY_SOURCES:
+            raise ValueError(f"velocity must be one of {', '.join(VELOCITY_SOURCES)}, got {self.config.velocity!r}")
+        self.own_velocity = self.config.velocity == "own"
+        #: the own estimate, computed whatever the policy observes (the log keeps both)
+        self.velocity = StreamEstimate(embodiment.hip_positions(), embodiment.shanks)
+        self.state = StateStore(lc, clock, joint_offsets=self.config.joint_offsets, velocity=self.velocity)
         #: our own spi_debug_cmd messages come back (memq, udpm loopback); anything else is a second sender
         self.own_commands = OwnCommands(maxlen=256)
         self._cmd_sub = lc.subscribe(COMMAND, self._on_command)
@@ -289,6 +307,8 @@ class Controller(Endings):
         """Standing up, ready, policy: every step is checked first."""
         if not fresh.ok:
             return self.trip(fresh, now)
+        if not (imu := self._imu_fresh(now)).ok:
+            return self.trip(imu, now)
         if self.guard is not None and (why := self._guard_problem(now)) is not None:
             return self._guard_ended(now, *why)
         tilt = safety.check_tilt(self.state.estimate.rpy)
@@ -352,6 +372,13 @@ class Controller(Endings):
             else:
                 self.telemetry.send(mode=Mode.WAITING)
             return
+        if not (imu := self._imu_fresh(now)).ok:
+            if late:
+                self.refuse(f"no fresh IMU on '{IMU}' within {self.config.wait_timeout:g} s for the own velocity "
+                            f"estimate ({imu.detail}); give --velocity robot to use the robot's state_estimator", now)
+            else:
+                self.telemetry.send(mode=Mode.WAITING)
+            return
         if self.guard is not None and self.guard.not_ready() is not None:
             if late:
                 self.refuse(self.guard.refusal(self.config.wait_timeout), now)
@@ -386,7 +413,7 @@ class Controller(Endings):
         self.policy.reset([self.embodiment])
         self._last_action = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
         self._policy_t0 = now
-        self._p0 = self.state.estimate.p.copy()
+        self._p0 = self._position().copy()
         self._kp, self._kd = safety.policy_gains()
         self.mode = Mode.POLICY
         self.log(
@@ -399,7 +426,7 @@ class Controller(Endings):
             self._policy_t_last = now
             self._stop(ExitCode.OK, f"completed {self.config.seconds:g} s", now)
             return
-        fence = safety.check_distance(self.state.estimate.p, self._p0, self.config.radius)
+        fence = safety.check_distance(self._position(), self._p0, self.config.radius)
         if not fence.ok:
             return self.trip(fence, now)
         leg, est = self.state.leg, self.state.estimate
@@ -407,8 +434,8 @@ class Controller(Endings):
         if self.steering is not None:
             pad = self.state.gamepad
             self.command = self.steering.update(pad.sticks if pad else None, now, self.config.period)
-        obs = self.obs_spec.observe(est.v_body, est.omega_body, est.quat, leg.q, leg.qd, self._last_action,
-                                    self.command)
+        v_body = self.velocity.v_body if self.own_velocity else est.v_body
+        obs = self.obs_spec.observe(v_body, est.omega_body, est.quat, leg.q, leg.qd, self._last_action, self.command)
         r = policy_step.step(self.policy, obs, self._q_des)
         if r.action is None:  # a crashing policy is a bad action, not a crash without damping
             return self.trip(r.check, now, exit_code=ExitCode.BAD_ACTION)
@@ -440,6 +467,7 @@ class Controller(Endings):
     ) -> None:
         self._q_des = np.asarray(q_des, dtype=np.float64).copy()
         self._send_command(self._q_des, self._kp, self._kd)
+        self._publish_own_estimate()
         leg = self.state.leg
         age_ms = (now - leg.received_at) * 1e3 if leg is not None else 0.0
         if record_latency and leg is not None:
@@ -468,6 +496,25 @@ class Controller(Endings):
             self.telemetry.publish(COMMAND, data)
         self.commands_sent += 1
 
+    def _publish_own_estimate(self) -> None:
+        """The own estimate on ``eat_estimate`` (after the command: off the latency path), for logs and viewers."""
+        if self.velocity.updates:
+            f = self.velocity.fields()
+            self.telemetry.publish(OWN_ESTIMATE, encode_state_estimator(f["p"], f["vWorld"], f["vBody"], f["rpy"],
+                                                                         f["omegaBody"], f["omegaWorld"], f["quat"]))
+
+    def _imu_fresh(self, now: float) -> safety.Check:
+        """The IMU's staleness check (a STALE_IMU event); always OK with the robot's velocity."""
+        if not self.own_velocity:
+            return safety.OK
+        check = safety.check_staleness(now, self.state.imu_received_at(), self.config.stale_timeout,
+                                       what=f"IMU ({IMU})")
+        return check if check.ok else safety.Check(SafetyEvent.STALE_IMU, check.detail)
+
+    def _position(self) -> np.ndarray:
+        """The body position distance_m and the geofence read: the own estimate's, or state_estimator's p."""
+        return self.velocity.position if self.own_velocity else self.state.estimate.p
+
     def _send_damping(self, now: float, event: int = 0) -> None:
         kp, kd = safety.damping_gains()
         q = self.state.leg.q if self.state.leg is not None else self._q_des
@@ -495,6 +542,8 @@ class Controller(Endings):
         if not self.active:
             return False
         fresh = safety.check_staleness(now, self.state.state_received_at(), self.config.stale_timeout)
+        if fresh.ok:
+            fresh = self._imu_fresh(now)
         if not fresh.ok:
             self.trip(fresh, now)
             return True
@@ -505,6 +554,8 @@ class Controller(Endings):
         t = self.state.state_received_at()
         if not self.active or t is None:
             return None
+        if self.own_velocity and (imu := self.state.imu_received_at()) is not None:
+            t = min(t, imu)
         return t + self.config.stale_timeout
 
     # --- reporting ----------------------------------------------------------------------------------
@@ -542,20 +593,20 @@ class Controller(Endings):
         self._yaw_last = yaw
 
     def displacement(self) -> float:
-        """Horizontal distance (state_estimator p x, y) from where the policy started [m]; frozen at its end."""
+        """Horizontal distance (the velocity source's x, y) from where the policy started [m]; frozen at its end."""
         if self._displacement_final is not None:
             return self._displacement_final
         if self._p0 is None or self.state.estimate is None:
             return 0.0
-        return float(np.linalg.norm(self.state.estimate.p[:2] - self._p0[:2]))
+        return float(np.linalg.norm(self._position()[:2] - self._p0[:2]))
 
     def distance(self) -> float:
-        """Forward travel (state_estimator p x) under the policy; frozen when the policy phase ends."""
+        """Forward travel (the velocity source's x) under the policy; frozen when the policy phase ends."""
         if self._distance_final is not None:
             return self._distance_final
         if self._p0 is None or self.state.estimate is None:
             return 0.0
-        return float(self.state.estimate.p[0] - self._p0[0])
+        return float(self._position()[0] - self._p0[0])
 
     def policy_seconds(self) -> float:
         if self._policy_t0 is None:

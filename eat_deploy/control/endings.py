@@ -41,7 +41,8 @@ class Endings:
         self.events.append(
             EventRecord(int(check.event), check.event.label, check.detail, self.mode.name.lower(), self.elapsed(now))
         )
-        silent = self.guard is not None and check.event == SafetyEvent.STALE_STATE
+        stale = check.event in (SafetyEvent.STALE_STATE, SafetyEvent.STALE_IMU)
+        silent = self.guard is not None and stale
         how = "silent, the guard takes over" if silent else "damping" if check.event == SafetyEvent.TILT else "stop"
         self.log(f"SAFETY: {check.event.label}: {check.detail} -> {how}")
         if action is not None:
@@ -50,7 +51,7 @@ class Endings:
             self._record_end(code, f"{check.event.label}: {check.detail}", now)
             self.mode = Mode.STOPPED
             return
-        damp = check.detail if check.event in (SafetyEvent.TILT, SafetyEvent.STALE_STATE) else ""
+        damp = check.detail if check.event == SafetyEvent.TILT or stale else ""
         self._stop(code, f"{check.event.label}: {check.detail}", now, event=check.event, damp_reason=damp)
 
     def refuse(self, reason: str, now: float | None = None) -> None:

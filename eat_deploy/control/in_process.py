@@ -68,5 +68,6 @@ def twin_summary(ctrl, server, wall_s: float) -> dict:
     summary = ctrl.summary()
     summary["wall_s"] = round(wall_s, 2)
     summary["twin_fell"] = bool(server.twin.fallen())
+    summary["twin_estimator"] = server.twin.estimator  # what state_estimator carried
     summary["fell"] = summary["fell"] or summary["twin_fell"]
     return summary

@@ -22,6 +22,7 @@ class Mode(enum.IntEnum):
 #: the exit code of a trip on each event (others: ERROR)
 EVENT_EXIT = {
     SafetyEvent.STALE_STATE: ExitCode.STALE,
+    SafetyEvent.STALE_IMU: ExitCode.STALE_IMU,
     SafetyEvent.TILT: ExitCode.TILT,
     SafetyEvent.NON_FINITE: ExitCode.BAD_ACTION,
     SafetyEvent.JOINT_POSITION_LIMIT: ExitCode.BAD_ACTION,

@@ -84,6 +84,7 @@ class SafetyEvent(enum.IntEnum):
     OPERATOR_STOP = 8
     SEQUENCE_ERROR = 9
     DISTANCE_LIMIT = 10
+    STALE_IMU = 11
 
     @property
     def label(self) -> str:

@@ -9,6 +9,11 @@ packet must never stop the controller, and a stream of them shows up as stale st
 
 ``state_sequence`` counts accepted ``leg_control_data`` messages (the robot sends no
 sequence number of its own); telemetry reports the one each command was computed from.
+
+With a :class:`sim_twin.own_estimator.StreamEstimate` (``velocity``), every accepted
+``leg_control_data`` also updates the controller's own velocity estimate with the latest
+``microstrain`` sample, in arrival order, from the message as sent (``eat-deploy replay estimate``
+recomputes it from a log the same way).
 """
 
 from __future__ import annotations
@@ -24,16 +29,20 @@ import numpy as np
 from calibration.joints import apply_offsets
 from eat_deploy.control.steering import Sticks
 from lcm_types import eat_twin_status_t, gamepad_lcmt
-from lcm_types.fast import decode_leg_control_data, decode_state_estimator
+from lcm_types.fast import decode_leg_control_data, decode_microstrain, decode_state_estimator
+from sim_twin.own_estimator import StreamEstimate, imu_sample
 
 #: channels (docs/protocol.md); the gamepad is the Cheetah-Software ``interface`` channel
 LEG_DATA = "leg_control_data"
 STATE_ESTIMATOR = "state_estimator"
+IMU = "microstrain"
 GAMEPAD = "interface"
 TWIN_STATUS = "eat_twin_status"
 COMMAND = "spi_debug_cmd"
 TELEMETRY = "eat_telemetry"
-SUBSCRIBED = (LEG_DATA, STATE_ESTIMATOR, GAMEPAD, TWIN_STATUS)
+#: run's own velocity estimate (state_estimator_lcmt), published with each command for logs and viewers
+OWN_ESTIMATE = "eat_estimate"
+SUBSCRIBED = (LEG_DATA, STATE_ESTIMATOR, IMU, GAMEPAD, TWIN_STATUS)
 
 
 @dataclass
@@ -53,6 +62,14 @@ class Estimate:
     rpy: np.ndarray
     omega_body: np.ndarray
     quat: np.ndarray
+    received_at: float
+
+
+@dataclass
+class Imu:
+    quat: np.ndarray  # (w, x, y, z), unit
+    gyro: np.ndarray
+    acc: np.ndarray
     received_at: float
 
 
@@ -90,13 +107,17 @@ class StateStore:
         clock: Callable[[], float] = time.monotonic,
         on_message: Callable[[str, bytes], None] | None = None,
         joint_offsets: np.ndarray | None = None,
+        velocity: StreamEstimate | None = None,
     ) -> None:
         self.lc = lc
+        #: the own velocity estimate, updated on every accepted leg message (None: not computed)
+        self.velocity = velocity
         #: encoder zero offsets (measured - true), removed from every q before anyone sees it
         self.joint_offsets = joint_offsets
         self.clock = clock
         self.leg: LegData | None = None
         self.estimate: Estimate | None = None
+        self.imu: Imu | None = None
         self.gamepad: Gamepad | None = None
         self.status: TwinStatus | None = None
         self.received: Counter[str] = Counter()
@@ -111,6 +132,8 @@ class StateStore:
             lc.subscribe(GAMEPAD, self._on_gamepad),
             lc.subscribe(TWIN_STATUS, self._on_status),
         ]
+        if velocity is not None:  # the IMU (1 kHz) only where an estimate needs it: not in the guard
+            self._subs.append(lc.subscribe(IMU, self._on_imu))
 
     def close(self) -> None:
         for sub in self._subs:
@@ -148,6 +171,24 @@ class StateStore:
             self.leg_sequence,
             wall,
         )
+        if self.velocity is not None:
+            self.velocity.on_leg(m)
+
+    def _on_imu(self, channel: str, data: bytes) -> None:
+        now = self.clock()
+        if self._on_message is not None:
+            self._on_message(channel, data)
+        try:
+            m = decode_microstrain(data)
+        except Exception:
+            return self._bad(channel)
+        sample = imu_sample(m)
+        if sample is None:
+            return self._bad(channel)
+        self.received[channel] += 1
+        self.imu = Imu(*sample, now)
+        if self.velocity is not None:
+            self.velocity.imu = sample
 
     def _on_estimate(self, channel: str, data: bytes) -> None:
         now = self.clock()
@@ -205,6 +246,9 @@ class StateStore:
             self.on_status(status)
 
     # --- queries --------------------------------------------------------------------------------
+    def imu_received_at(self) -> float | None:
+        return None if self.imu is None else self.imu.received_at
+
     def state_received_at(self) -> float | None:
         """Receive time of the *older* of the two state streams (both are needed), or None."""
         if self.leg is None or self.estimate is None:

@@ -63,6 +63,7 @@ def run_summary(ctrl, clock: str) -> dict:
         "policy": ctrl.telemetry.policy,
         "embodiment": ctrl.embodiment.to_list(),
         "extrapolating": ctrl.extrapolating,
+        "velocity": ctrl.config.velocity,
         "distance_m": round(dist, 4),
         "speed_mps": round(dist / secs, 4) if secs > 0 else 0.0,
         "displacement_m": round(ctrl.displacement(), 4),

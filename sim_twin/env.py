@@ -57,6 +57,7 @@ from sim_twin.policy_io import (
     action_to_q_des,
     build_observation,
     layout_dim,
+    noise_scales,
     privileged_observation,
     projected_gravity,
     senses_lin_vel,
@@ -102,15 +103,6 @@ REWARD_SCALES_V2 = {
     "stand_still": -0.01,
     "stand_drift": -8.0,
 }
-#: legged_gym noise scales, per observation block (multiplied by the block's obs scale)
-OBS_NOISE = np.concatenate([np.full(3, 0.1 * 2.0), np.full(3, 0.2 * 0.25), np.full(3, 0.05),
-                            np.full(12, 0.01), np.full(12, 1.5 * 0.05), np.zeros(12)]).astype(np.float32)
-
-
-def obs_noise_scales(layout: str) -> np.ndarray:
-    """:data:`OBS_NOISE` for a layout: without the linear-velocity block if it has none, no noise on the command."""
-    noise = OBS_NOISE if senses_lin_vel(layout) else OBS_NOISE[3:]
-    return np.concatenate([noise, np.zeros(3, np.float32)]) if takes_command(layout) else noise
 #: stock base-height target of the appendix run [m]; other shapes shift it by their stand height
 STOCK_BASE_HEIGHT = 0.29
 
@@ -172,14 +164,27 @@ class EnvConfig:
     air_time_target: float = 0.5  # legged_gym's feet_air_time offset [s]
     clearance_ratio: float = 0.25  # swing-apex target above the ground = ratio x the leg's tibia
     clearance_sigma: float = 0.5  # relative width of the apex reward
+    #: what the critic reads beyond the policy's observation (:data:`PRIVILEGED`; empty: the observation only)
+    privileged: tuple = ()
 
     @classmethod
     def v2(cls, **overrides) -> EnvConfig:
         """Task v2: native PD, sampled velocity commands observed (layout v2, 45-D), legged_gym's tracking sigma and the
         gait terms of :data:`REWARD_SCALES_V2`; ``overrides`` replace any field (e.g. ``episode_s``)."""
         v2 = dict(native_pd=True, sample_commands=True, obs_layout="v2", tracking_sigma=0.25,
-                  clearance_ratio=0.35, air_time_target=0.25, reward_scales=dict(REWARD_SCALES_V2))
+                  clearance_ratio=0.35, air_time_target=0.25, reward_scales=dict(REWARD_SCALES_V2),
+                  privileged=("base_lin_vel",))
         return cls(**{**v2, **overrides})
+
+    @classmethod
+    def v3(cls, **overrides) -> EnvConfig:
+        """Task v3: task v2 observing what ``run`` gives a policy on the robot (layout v1+command, the base velocity
+        from the own estimate, computed every physics step), a critic that also reads the true velocity, the
+        contacts, the friction and the payload, and a swing-apex target (0.4 x tibia at weight 6) for a median
+        apex of 5 cm; ``overrides`` replace any field."""
+        v3 = dict(obs_layout="v1+command", estimator="own", clearance_ratio=0.4, privileged=PRIVILEGED,
+                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 6.0})
+        return cls.v2(**{**v3, **overrides})
 
     @property
     def policy_dt(self) -> float:
@@ -193,18 +198,23 @@ class EnvConfig:
         return asdict(self)
 
 
-TASKS = ("v1", "v2")
+TASKS = ("v1", "v2", "v3")
 #: what the policy observes as its base linear velocity (EnvConfig.estimator)
 ESTIMATORS = ("cheater", "robot", "own")
+#: the privileged critic's terms (EnvConfig.privileged), in the order LeggedEnv.privileged concatenates them
+PRIVILEGED = ("base_lin_vel", "contacts", "friction", "payload")
 
 
 def task(name: str = "v1") -> tuple[EnvConfig, Randomization]:
     """The env config and randomisation of a named task: ``"v1"``, the bundled experts' (legged_gym flat
-    task at the fixed forward command), or ``"v2"`` (transfer randomisation, velocity commands, gait terms)."""
+    task at the fixed forward command), ``"v2"`` (transfer randomisation, velocity commands, gait terms) or
+    ``"v3"`` (v2 on the own velocity estimate, privileged critic: :meth:`EnvConfig.v3`)."""
     if name == "v1":
         return EnvConfig(), Randomization()
     if name == "v2":
         return EnvConfig.v2(), Randomization.v2()
+    if name == "v3":
+        return EnvConfig.v3(), Randomization.v2()
     raise ValueError(f"unknown task {name!r}; known: {', '.join(TASKS)}")
 
 
@@ -493,13 +503,27 @@ class LeggedEnv:
                                 s["gravity"], s["q"], s["qd"], self.actions,
                                 self.command if takes_command(layout) else None)
         if self.cfg.obs_noise > 0:
-            noise = obs_noise_scales(layout)
+            noise = noise_scales(layout)
             obs = obs + (self.cfg.obs_noise * noise * self.rng.uniform(-1, 1, obs.shape)).astype(np.float32)
         return obs
 
     def privileged(self) -> np.ndarray:
-        """What a critic sees beyond the actor's observation: the true body-frame linear velocity (N, 3)."""
-        return privileged_observation(self.base_state()["v_body"])
+        """What the critic reads beyond the actor's observation (``cfg.privileged``, in :data:`PRIVILEGED`'s
+        order): the true body-frame linear velocity (3, v1-scaled), the feet's contacts (4), the ground's
+        friction (1) and the added mass [kg] with its offset [m] (4)."""
+        parts = []
+        for name in self.cfg.privileged:
+            if name == "base_lin_vel":
+                parts.append(privileged_observation(self.base_state()["v_body"]))
+            elif name == "contacts":
+                parts.append(self.contacts.astype(np.float32))
+            elif name == "friction":
+                parts.append(self.friction[:, None].astype(np.float32))
+            elif name == "payload":
+                parts.append(np.concatenate([self.added_mass[:, None], self.payload_offset], axis=1).astype(np.float32))
+            else:
+                raise ValueError(f"unknown privileged term {name!r}; known: {', '.join(PRIVILEGED)}")
+        return np.concatenate(parts, axis=1)
 
     # --- the robot's state estimator (sim_twin.estimator) ---------------------------------------
     def _init_estimator(self) -> None:

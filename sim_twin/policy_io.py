@@ -17,6 +17,11 @@ Observation (the EAT paper's state, legged_gym flat scales, robot joint order):
 33-44 previous action (raw)                       12     1.0
 ====  =========================================  =====  =======
 
+Each block is a named term (:data:`TERMS`: dims, scale, training noise, what the controller reads on the
+robot); the base linear velocity's source is the policy's own record (``config["obs"]["velocity_source"]``,
+:data:`VELOCITY_SOURCES`), so the same layout serves a policy trained on ground truth and one trained on the
+own estimate.
+
 Layouts, by name (``LAYOUTS``; a checkpoint records its layout's blocks in ``config["obs"]``):
 
 * ``v1``: the table above, 45-D.  The paper's state has no velocity command: these policies (the
@@ -34,23 +39,51 @@ scale 0.25 and the abad joints at half that (rapid-locomotion ``hip_scale_reduct
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from sim_twin import robot
 
 OBS_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ObsTerm:
+    """One block of the observation: its name, size and scale, its training noise, and where it comes from."""
+
+    name: str
+    dims: int
+    scale: float | tuple[float, ...]
+    #: legged_gym's noise amplitude in the term's own units (uniform, times the env's noise level)
+    noise: float
+    #: what the controller reads on the robot
+    source: str
+
+
+#: every observation term, by name (legged_gym flat scales and noise)
+TERMS = {t.name: t for t in (
+    ObsTerm("base_lin_vel", 3, 2.0, 0.1, "the policy's velocity source (VELOCITY_SOURCES)"),
+    ObsTerm("base_ang_vel", 3, 0.25, 0.2, "state_estimator omegaBody (the IMU's gyro)"),
+    ObsTerm("projected_gravity", 3, 1.0, 0.05, "state_estimator quat"),
+    ObsTerm("joint_pos", 12, 1.0, 0.01, "leg_control_data q minus the default pose"),
+    ObsTerm("joint_vel", 12, 0.05, 1.5, "leg_control_data qd"),
+    ObsTerm("last_action", 12, 1.0, 0.0, "the policy's previous action"),
+    ObsTerm("command", 3, (2.0, 2.0, 0.25), 0.0, "the gamepad's sticks (DesiredStateCommand) or --command"),
+)}
+#: where ``base_lin_vel`` comes from, as a policy records it (``config["obs"]["velocity_source"]``)
+VELOCITY_SOURCES = {
+    "truth": "ground truth (simulation only; the bundled v1 policies were trained on it)",
+    "robot": "the robot's state_estimator (every foot trusted: about zero while walking)",
+    "own": "the contact-aided estimate eat-deploy run computes (sim_twin.own_estimator)",
+}
+#: the velocity source a training env's estimator gives (sim_twin.env.EnvConfig.estimator)
+ESTIMATOR_SOURCE = {"cheater": "truth", "robot": "robot", "own": "own"}
 #: the v1 blocks: (name, dims, scale)
-OBS_LAYOUT = (
-    ("base_lin_vel", 3, 2.0),
-    ("base_ang_vel", 3, 0.25),
-    ("projected_gravity", 3, 1.0),
-    ("joint_pos", 12, 1.0),
-    ("joint_vel", 12, 0.05),
-    ("last_action", 12, 1.0),
-)
+OBS_LAYOUT = tuple((t.name, t.dims, t.scale) for t in TERMS.values() if t.name != "command")
 OBS_DIM = sum(n for _, n, _ in OBS_LAYOUT)
 ACT_DIM = robot.NUM_JOINTS
-COMMAND_SCALE = np.array([2.0, 2.0, 0.25])
+COMMAND_SCALE = np.array(TERMS["command"].scale)
 COMMAND_BLOCK = ("command", 3, COMMAND_SCALE.tolist())
 #: the observation layouts by name (module docstring)
 LAYOUTS = {
@@ -66,6 +99,12 @@ ACTION_SCALE = np.array([0.125, 0.25, 0.25] * robot.NUM_LEGS)
 ACTION_CLIP = 100.0
 OBS_CLIP = 100.0
 _SCALES = np.concatenate([np.full(n, s) for _, n, s in OBS_LAYOUT]).astype(np.float32)
+
+
+def noise_scales(layout: str) -> np.ndarray:
+    """Each observation value's noise amplitude (term noise x scale) in a layout, float32."""
+    return np.concatenate([np.full(TERMS[name].dims, TERMS[name].noise) * np.asarray(TERMS[name].scale)
+                           for name, _, _ in LAYOUTS[layout]]).astype(np.float32)
 
 
 def layout_dim(layout: str) -> int:
@@ -98,11 +137,15 @@ def layout_named(blocks) -> str | None:
     return next((k for k, v in LAYOUTS.items() if [(n, d) for n, d, _ in v] == names), None)
 
 
-def layout_metadata(layout: str = "v1") -> dict:
-    """What a dataset or checkpoint records about its observations."""
+def layout_metadata(layout: str = "v1", velocity_source: str = "truth") -> dict:
+    """What a dataset or checkpoint records about its observations (``velocity_source``: VELOCITY_SOURCES; only
+    for a layout with ``base_lin_vel``)."""
+    if velocity_source not in VELOCITY_SOURCES:
+        raise ValueError(f"velocity source must be one of {', '.join(VELOCITY_SOURCES)}, got {velocity_source!r}")
     return {
         "obs_version": OBS_VERSION,
         "layout": layout,
+        "velocity_source": velocity_source if senses_lin_vel(layout) else None,
         "obs_layout": [[name, n, s] for name, n, s in LAYOUTS[layout]],
         "obs_dim": layout_dim(layout),
         "act_dim": ACT_DIM,

@@ -155,7 +155,7 @@ def test_a_task_v2_expert_takes_layout_v2_loads_and_is_checked_by_the_v2_gate(tm
 
 
 def test_train_refuses_an_unknown_task(tmp_path):
-    res = CliRunner().invoke(app, ["experts", "train", "--task", "v3", "--shape", "0.3,0.2,0.2",
+    res = CliRunner().invoke(app, ["experts", "train", "--task", "v9", "--shape", "0.3,0.2,0.2",
                                    "--out", str(tmp_path / "reg"), "--runs", str(tmp_path / "runs")])
-    assert isinstance(res.exception, UserError) and "v3" in str(res.exception)
+    assert isinstance(res.exception, UserError) and "v9" in str(res.exception)
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())

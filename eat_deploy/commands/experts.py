@@ -25,7 +25,7 @@ def _print_check_table(res: dict) -> None:
     from rich.table import Table
 
     t = Table(title=f"experts: {res['passed']}/{res['total']} pass")
-    if res["experts"] and res["experts"][0].get("task") == "v2":
+    if res["experts"] and res["experts"][0].get("task") in ("v2", "v3"):
         for c in ("shape", "distance m", "falls clean/noisy", "apex cm", "stance", "vx err", "yaw err", "drift",
                   "pass"):
             t.add_column(c)
@@ -63,7 +63,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         single_out: Path = typer.Option(None, "--single-out", help="also copy the stock shape's expert here (as "
                                         "the bundled ppo-single policy)"),
         task: str = typer.Option(DEFAULT_TASK, help="training task: v1 (the bundled experts': forward command, "
-                                 "45-D) or v2 (velocity commands, 48-D, gait terms, transfer randomisation)"),
+                                 "45-D), v2 (velocity commands, no linear velocity, 45-D, gait terms, transfer "
+                                 "randomisation) or v3 (v2's task on the own velocity estimate, 48-D, privileged "
+                                 "critic)"),
         max_steps: int = typer.Option(None, help="step cap per warm-started expert (default: the task's, "
                                       + ", ".join(f"{k} {v[1]:,}" for k, v in TASK_MAX_STEPS.items()) + ")"),
         root_max_steps: int = typer.Option(None, help="step cap per seed of the from-scratch root (default: the "
@@ -78,6 +80,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                                          "(T,F,H) until it passes with a 5% distance margin (repeatable)"),
         retry: list[str] = typer.Option(None, "--retry", help="with --resume: train this shape (T,F,H) again "
                                         "from another parent; the better of the two is kept (repeatable)"),
+        init_policy: str = typer.Option(None, "--init-policy", help="start the root's actor from this exported "
+                                        "expert (a bundled name or folder) of the task's layout, e.g. "
+                                        "expert-v2-trial for task v3; the critic starts fresh"),
         as_json: Json = False,
     ) -> None:
         """Train one expert per shape (root from scratch, the rest warm-started), gated."""
@@ -107,7 +112,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         t0 = time.time()
         man = train_grid(shapes, out, runs, workers, resume, ray,
                          {"child_max_steps": max_steps, "root_max_steps": root_max_steps, "task": task,
-                          "max_wall_s": max_minutes * 60 if max_minutes else None},
+                          "max_wall_s": max_minutes * 60 if max_minutes else None, "init_policy": init_policy},
                          grid_name=grid if not shape else "custom", progress=progress, single_dir=single_out,
                          retry_failed=retry_failed, refine=[Embodiment.parse(r) for r in refine or []],
                          retry_shapes=[Embodiment.parse(r) for r in retry or []])

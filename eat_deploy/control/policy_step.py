@@ -29,6 +29,7 @@ from sim_twin.policy_io import (
     ACTION_SCALE,
     FORWARD_COMMAND,
     LAYOUTS,
+    VELOCITY_SOURCES,
     action_to_q_des,
     build_observation,
     layout_dim,
@@ -46,9 +47,15 @@ _LAYOUT_BY_DIM = {layout_dim(name): name for name in ("v1", "v1+command")}
 
 @dataclass(frozen=True)
 class ObsSpec:
-    """The observation a policy takes: one of :data:`sim_twin.policy_io.LAYOUTS` (v1, v1+command, v2)."""
+    """The observation a policy takes: one of :data:`sim_twin.policy_io.LAYOUTS` (v1, v1+command, v2), and where
+    the base velocity it was trained on came from (:data:`sim_twin.policy_io.VELOCITY_SOURCES`; None without one)."""
 
     layout: str = "v1"
+    velocity_source: str | None = "truth"
+
+    def __post_init__(self) -> None:
+        if not senses_lin_vel(self.layout):  # a layout without base_lin_vel has no velocity source
+            object.__setattr__(self, "velocity_source", None)
 
     @property
     def obs_dim(self) -> int:
@@ -88,12 +95,16 @@ class ObsSpec:
                 raise PolicyError(f"the policy takes {dim} observation dims; the observation builder makes 45 "
                                   f"(or 48 with the command block)")
             layout = _LAYOUT_BY_DIM[dim]
+        source = obs.get("velocity_source", "truth") if senses_lin_vel(layout) else None
+        if source is not None and source not in VELOCITY_SOURCES:
+            raise PolicyError(f"the policy was trained on velocity source {source!r}; known: "
+                              f"{', '.join(VELOCITY_SOURCES)}")
         for key, ours in (("action_scale", ACTION_SCALE), ("default_pose", robot.DEFAULT_POSE)):
             theirs = obs.get(key)
             if theirs is not None and (np.shape(theirs) != ours.shape or not np.allclose(theirs, ours, atol=1e-6)):
                 raise PolicyError(f"the policy was trained with {key} {list(theirs)}; the action map uses "
                                   f"{ours.tolist()}")
-        return cls(layout)
+        return cls(layout, source)
 
     @classmethod
     def of(cls, policy) -> ObsSpec:

@@ -154,9 +154,10 @@ def check_experts(experts_dir: Path = EXPERTS_DIR, episodes: int = GATE_EPISODES
     for r in manifest["experts"]:
         pols.append(load_policy(Path(experts_dir) / r["checkpoint"]))
         shapes.append(r["shape"])
-    if manifest.get("task", "v1") == "v2":
+    task = manifest.get("task", "v1")
+    if task in COMMAND_TASKS:
         res = evaluate_v2([p.act for p in pols], shapes, episodes=episodes, nthread=nthread, seed=seed,
-                          obs_spec=ObsSpec.of(pols[0]))
+                          obs_spec=ObsSpec.of(pols[0]), task=task)
     else:
         res = evaluate([p.act for p in pols], shapes, episodes=episodes, nthread=nthread, seed=seed)
     for m in res:
@@ -168,7 +169,7 @@ def check_experts(experts_dir: Path = EXPERTS_DIR, episodes: int = GATE_EPISODES
 def markdown_table(res: dict, manifest: dict) -> str:
     """The per-expert table of docs/experts.md: gate metrics plus training cost."""
     by_shape = {tuple(r["shape"]): r for r in manifest["experts"]}
-    if manifest.get("task") == "v2":
+    if manifest.get("task") in COMMAND_TASKS:
         return _markdown_table_v2(res, manifest, by_shape)
     rows = ["| shape (T, F, H) | distance m | fall rate | duty FR FL HR HL | heading drift deg | pass | steps | "
             "wall-clock s | parent |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -212,6 +213,11 @@ GATE_V2 = {
     "max_yaw_tracking_error_radps": 0.20,
     "max_stand_drift_mps": 0.05,
 }
+#: task v3's gate: v2's with a 5 cm swing apex, measured with the own velocity estimate in the loop (the task's env)
+GATE_V3 = {**GATE_V2, "min_swing_apex_median_m": 0.05}
+#: the tasks with velocity commands and their gates (evaluate_v2 serves both)
+GATES = {"v2": GATE_V2, "v3": GATE_V3}
+COMMAND_TASKS = tuple(GATES)
 #: the commanded (vx [m/s], yaw rate [rad/s]) pairs of the tracking test, vy 0, inside the training ranges
 V2_TRACKING_COMMANDS = ((-0.3, 0.0), (0.25, 0.0), (0.5, 0.0), (1.0, 0.0), (0.5, -1.0), (0.5, 1.0),
                         (0.0, -0.5), (0.0, 0.5))
@@ -242,21 +248,24 @@ def v2_clean_randomization(pushes: bool = True):
                          push_interval_s=v2.push_interval_s, push_vel=v2.push_vel)
 
 
-def v2_env(spec, shapes, command, seconds: float, rand, seed: int, nthread: int = 1, obs_noise: float = 0.0):
-    """The v2 task's env with the deployed clamp, at fixed commands (one, or one row per robot), standing start."""
+def v2_env(spec, shapes, command, seconds: float, rand, seed: int, nthread: int = 1, obs_noise: float = 0.0,
+           task_name: str = "v2"):
+    """A command task's env (v2, v3: its estimator too) with the deployed clamp, at fixed commands (one, or one
+    row per robot), standing start."""
     import dataclasses
 
     from eat_deploy.control.batched_step import ClampedEnv
     from sim_twin.env import task
 
-    cfg, _ = task("v2")
+    cfg, _ = task(task_name)
     cfg = dataclasses.replace(cfg, episode_s=seconds, obs_noise=obs_noise, reset_base_vel=0.0, nthread=nthread)
     return ClampedEnv(list(shapes), spec, cfg=cfg, rand=rand, seed=seed, command=np.asarray(command, dtype=float))
 
 
-def clean_env(spec, shapes, command, seconds: float, seed: int = 0, pushes: bool = True, nthread: int = 1):
+def clean_env(spec, shapes, command, seconds: float, seed: int = 0, pushes: bool = True, nthread: int = 1,
+              task_name: str = "v2"):
     """The clean condition's env (``experts gait`` and the gate's walking episodes)."""
-    return v2_env(spec, shapes, command, seconds, v2_clean_randomization(pushes), seed, nthread)
+    return v2_env(spec, shapes, command, seconds, v2_clean_randomization(pushes), seed, nthread, task_name=task_name)
 
 
 def _rollout(env, act_fns, groups, settle_s: float = 0.0) -> dict:
@@ -299,7 +308,7 @@ def _rollout(env, act_fns, groups, settle_s: float = 0.0) -> dict:
 def evaluate_v2(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float = GATE_SECONDS, seed: int = 1234,
                 nthread: int = 1, obs_spec=None, tracking_episodes: int = V2_TRACKING_EPISODES,
                 stand_episodes: int = V2_STAND_EPISODES, settle_s: float = V2_SETTLE_S,
-                window_s: float = V2_WINDOW_S) -> list[dict]:
+                window_s: float = V2_WINDOW_S, task: str = "v2") -> list[dict]:
     """The v2 gate of each (act_fn, shape) pair, all pairs in one batch per condition.
 
     Conditions, every step through the deployed clamp at a fixed command: *clean* (``episodes`` x ``seconds``
@@ -307,12 +316,15 @@ def evaluate_v2(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float =
     *noisy* (the same under ``Randomization.v2().noisy()`` and observation noise): noisy falls; *commands*
     (no pushes, no randomisation): ``tracking_episodes`` per pair of :data:`V2_TRACKING_COMMANDS` and
     ``stand_episodes`` at zero, averaged over ``window_s`` after ``settle_s``: tracking errors, stand drift.
+    ``task`` (v2, v3) sets the env (v3: the own velocity estimate in the loop) and the gate table (:data:`GATES`).
     """
     from eat_deploy.control.policy_step import ObsSpec
     from sim_twin.embodiment import Embodiment
     from sim_twin.env import Randomization
+    from sim_twin.env import task as env_task
+    from sim_twin.policy_io import ESTIMATOR_SOURCE
 
-    spec = obs_spec or ObsSpec("v2")
+    spec = obs_spec or ObsSpec(env_task(task)[0].obs_layout)
     shapes = [s if isinstance(s, Embodiment) else Embodiment.from_sequence(s) for s in shapes]
     k = len(shapes)
 
@@ -321,15 +333,16 @@ def evaluate_v2(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float =
 
     walk = np.array([forward_speed(), 0.0, 0.0])
     emb, groups = batch(episodes)
-    clean = _rollout(clean_env(spec, emb, walk, seconds, seed, nthread=nthread), act_fns, groups)
+    env_kw = {"task_name": task}
+    clean = _rollout(clean_env(spec, emb, walk, seconds, seed, nthread=nthread, **env_kw), act_fns, groups)
     noisy = _rollout(v2_env(spec, emb, walk, seconds, Randomization.v2().noisy(), seed + 1, nthread,
-                            V2_NOISY_OBS_NOISE), act_fns, groups)
+                            V2_NOISY_OBS_NOISE, **env_kw), act_fns, groups)
     cmds = [(vx, 0.0, wz) for vx, wz in V2_TRACKING_COMMANDS for _ in range(tracking_episodes)]
     cmds += [(0.0, 0.0, 0.0)] * stand_episodes
     emb_c, groups_c = batch(len(cmds))
     command = np.tile(np.array(cmds), (k, 1))
-    cond = _rollout(v2_env(spec, emb_c, command, settle_s + window_s, Randomization.off(), seed + 2, nthread),
-                    act_fns, groups_c, settle_s)
+    cond_env = v2_env(spec, emb_c, command, settle_s + window_s, Randomization.off(), seed + 2, nthread, **env_kw)
+    cond = _rollout(cond_env, act_fns, groups_c, settle_s)
     out = []
     for i in range(k):
         g, gc = groups[i], groups_c[i]
@@ -345,7 +358,9 @@ def evaluate_v2(act_fns, shapes, episodes: int = GATE_EPISODES, seconds: float =
             "vx_tracking_error_mps": round(float(np.abs(cond["vx"][gc] - cm[:, 0])[track].mean()), 3),
             "yaw_tracking_error_radps": round(float(np.abs(cond["wz"][gc] - cm[:, 2])[track].mean()), 3),
             "stand_drift_mps": round(float(np.linalg.norm(cond["vxy"][gc][~track], axis=1).mean()), 4),
-            "episodes": episodes, "seconds": seconds, "task": "v2",
+            "episodes": episodes, "seconds": seconds, "task": task,
+            "layout": spec.layout,
+            "velocity_source": ESTIMATOR_SOURCE[cond_env.cfg.estimator] if spec.senses_lin_vel else None,
         }
         m["fail_reasons"] = v2_failures(m)
         m["pass"] = not m["fail_reasons"]
@@ -363,7 +378,7 @@ def _group_apex(gait, rows: slice) -> float:
 def v2_failures(m: dict, relax: float = 1.0, falls: tuple[float, float] | None = None) -> list[str]:
     """Why a v2 gate record fails (empty: it passes); ``relax`` > 1 loosens every bound, < 1 tightens it;
     ``falls`` (clean, noisy) replaces the two fall-rate bounds (not relaxed)."""
-    t = dict(GATE_V2)
+    t = dict(GATES[m.get("task", "v2")])
     if falls is not None:
         t["max_fall_rate_clean"], t["max_fall_rate_noisy"] = (f / relax for f in falls)
     lo, hi = t["stance_fraction_range"]
@@ -385,7 +400,7 @@ def v2_failures(m: dict, relax: float = 1.0, falls: tuple[float, float] | None =
 
 def v2_score(m: dict) -> float:
     """Gait quality for choosing parents and keeping the best checkpoint: each bound's share met, summed."""
-    t = GATE_V2
+    t = GATES[m.get("task", "v2")]
     lo, hi = t["stance_fraction_range"]
     stance_out = sum(max(lo - v, 0.0, v - hi) for v in m["stance_fraction"])
     return round(min(m["swing_apex_median_m"] / t["min_swing_apex_median_m"], 1.2)
@@ -400,11 +415,11 @@ def v2_score(m: dict) -> float:
 def run_gate(task: str, act_fns, shapes, episodes: int, seconds: float, seed: int, nthread: int = 1,
              obs_spec=None, screen: bool = False, dt: float = 0.005, decimation: int = 4) -> list[dict]:
     """The gate (or, with ``screen``, its cheap screen) of ``task``'s experts (``dt``, ``decimation``: v1's)."""
-    if task == "v2":
+    if task in COMMAND_TASKS:
         if screen:
             return evaluate_v2(act_fns, shapes, SCREEN_EPISODES, SCREEN_SECONDS, seed, nthread, obs_spec,
-                               tracking_episodes=1, stand_episodes=1, settle_s=1.0, window_s=2.0)
-        return evaluate_v2(act_fns, shapes, episodes, seconds, seed, nthread, obs_spec)
+                               tracking_episodes=1, stand_episodes=1, settle_s=1.0, window_s=2.0, task=task)
+        return evaluate_v2(act_fns, shapes, episodes, seconds, seed, nthread, obs_spec, task=task)
     if screen:
         episodes, seconds = SCREEN_EPISODES, SCREEN_SECONDS
     return evaluate(act_fns, shapes, episodes=episodes, seconds=seconds, seed=seed, nthread=nthread,
@@ -413,9 +428,9 @@ def run_gate(task: str, act_fns, shapes, episodes: int, seconds: float, seed: in
 
 def screen_passes(m: dict) -> bool:
     """Whether a screen record is good enough to run the full gate (v1: :func:`screen_ok`)."""
-    return not v2_failures(m, V2_SCREEN_RELAX, V2_SCREEN_FALLS) if m.get("task") == "v2" else screen_ok(m)
+    return not v2_failures(m, V2_SCREEN_RELAX, V2_SCREEN_FALLS) if m.get("task") in COMMAND_TASKS else screen_ok(m)
 
 
 def gate_passes(m: dict, margin: float = 1.0) -> bool:
     """The gate passed with ``margin`` (v1: on the distance; v2: every bound tightened by ``margin``)."""
-    return (not v2_failures(m, 1.0 / margin)) if m.get("task") == "v2" else passes_with_margin(m, margin)
+    return (not v2_failures(m, 1.0 / margin)) if m.get("task") in COMMAND_TASKS else passes_with_margin(m, margin)

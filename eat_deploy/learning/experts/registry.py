@@ -22,7 +22,7 @@ SINGLE_DIR = PACKAGE_DIR / "policies" / "ppo-single"
 MANIFEST_VERSION = 1
 #: the observation layout every expert of a registry takes, per training task (sim_twin.policy_io.LAYOUTS)
 OBS_LAYOUT = "sim_twin.policy_io v1"
-OBS_LAYOUTS = {"v1": OBS_LAYOUT, "v2": "sim_twin.policy_io v2"}
+OBS_LAYOUTS = {"v1": OBS_LAYOUT, "v2": "sim_twin.policy_io v2", "v3": "sim_twin.policy_io v1+command, own velocity"}
 
 
 def shape_name(shape) -> str:

@@ -13,7 +13,8 @@ written out by hand (same seed, same weights).  ``train.log`` has no PPO losses:
 them only to rsl-rl's log writer, which is off.
 
 A job is a plain dict (it crosses process and Ray boundaries): ``shape``, ``run_dir``, ``out_dir``
-and optionally ``name``, ``suffix``, ``seed``, ``parent`` (a run folder to warm-start from),
+and optionally ``name``, ``suffix``, ``seed``, ``parent`` (a run folder to warm-start from), ``init_policy``
+(an exported expert whose actor starts a job that has no parent),
 ``resume``, ``max_steps``, ``screen_every``, ``gate_episodes``, ``gate_seconds``, ``gate_margin``,
 ``stop_file``, ``no_export``, ``progress_file``, ``ppo`` and ``reward_scales`` (overrides), ``task`` (the
 env task, ``"v1"`` or ``"v2"``: its env config, randomisation and gate) and ``max_wall_s`` (stop after this
@@ -114,7 +115,26 @@ class _Job:
             state = torch.load(Path(parent) / "ckpt.pt", weights_only=True)
             self.alg.load(state, {"actor": True, "critic": True}, strict=True)
             self.say(f"warm start {self.name} from {parent}")
+        elif self.job.get("init_policy"):
+            self.load_actor(self.job["init_policy"])
         self.t0 = time.time()
+
+    def load_actor(self, policy: str) -> None:
+        """Warm-start the actor alone from an exported expert (a bundled name or folder) of the same layout; the
+        critic starts fresh (its privileged inputs may differ)."""
+        from eat_deploy.policy.base import load_policy
+
+        pol = load_policy(policy)
+        mine = [m for m in self.alg.actor.mlp if isinstance(m, torch.nn.Linear)]
+        theirs = pol.weights
+        if [w.shape for w, _ in theirs] != [tuple(m.weight.shape) for m in mine]:
+            raise ValueError(f"{policy}: actor layers {[w.shape for w, _ in theirs]} do not fit this task's "
+                             f"{[tuple(m.weight.shape) for m in mine]}")
+        with torch.no_grad():
+            for m, (w, b) in zip(mine, theirs, strict=True):
+                m.weight.copy_(torch.from_numpy(np.asarray(w, dtype=np.float32)))
+                m.bias.copy_(torch.from_numpy(np.asarray(b, dtype=np.float32)))
+        self.say(f"warm start {self.name}'s actor from {policy}")
 
     def wall(self) -> float:
         return self.wall_prev + time.time() - self.t0
@@ -188,7 +208,7 @@ class _Job:
     def finish(self, best, passed: bool, last_gate: dict | None, max_steps: int) -> dict:
         """Export the kept actor (the best gate so far, or the passing last one) and the job's record."""
         from eat_deploy.policy.expert import export_actor
-        from sim_twin.policy_io import layout_metadata
+        from sim_twin.policy_io import ESTIMATOR_SOURCE, layout_metadata
 
         wall = self.wall()
         if best is None or (passed and best[0] is not last_gate and last_gate["pass"]):
@@ -200,7 +220,7 @@ class _Job:
         extra = {"training": training_record(self.settings, self.cfg, self.rand, steps=self.steps,
                                              wall_s=round(wall, 1), parent=parent, seed=self.seed,
                                              task=self.task),
-                 "gate": gate, "obs": layout_metadata(self.cfg.obs_layout)}
+                 "gate": gate, "obs": layout_metadata(self.cfg.obs_layout, ESTIMATOR_SOURCE[self.cfg.estimator])}
         if not self.job.get("no_export"):
             export_actor(Path(self.job["out_dir"]) / self.name, layers, embodiment=self.e, extra=extra)
         return {"name": self.name, "task": self.task, "shape": self.e.to_list(), "steps": self.steps,

@@ -37,7 +37,8 @@ JOB_MAX_STEPS = 8_000_000
 DEFAULT_TASK = "v1"
 #: step caps per task, (from-scratch root per race seed, warm-started child); v2's from the env's cost estimate
 #: (a command-conditioned root from scratch <= 30 M steps, a child <= 2 M)
-TASK_MAX_STEPS = {"v1": (ROOT_MAX_STEPS, CHILD_MAX_STEPS), "v2": (30_000_000, 2_000_000)}
+TASK_MAX_STEPS = {"v1": (ROOT_MAX_STEPS, CHILD_MAX_STEPS), "v2": (30_000_000, 2_000_000),
+                  "v3": (30_000_000, 2_000_000)}
 #: PPO iterations between screens: the root learns slowly at first, a warm-started child is near the gate
 ROOT_SCREEN_EVERY = 10
 CHILD_SCREEN_EVERY = 5

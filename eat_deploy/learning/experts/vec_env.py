@@ -1,8 +1,9 @@
 """rsl-rl's ``VecEnv`` over :class:`sim_twin.env.LeggedEnv`: TensorDict observations, CPU tensors.
 
 Observations are the group ``{"policy": obs}`` (the env's layout of :mod:`sim_twin.policy_io`), read by
-actor and critic, and for a layout without the linear velocity (v2) the group ``"privileged"`` (the true
-body-frame velocity), read by the critic only: the robot cannot sense it, a value function may.
+actor and critic, and, where the task has a privileged critic (``EnvConfig.privileged``: tasks v2 and v3),
+the group ``"privileged"`` (the true body-frame velocity; v3 also the contacts, friction and payload), read by
+the critic only: the robot cannot sense it, a value function may.
 Time-outs are flagged apart from falls (``extras["time_outs"]``) so PPO
 bootstraps them.  The env's per-step info stays in ``extras["info"]``; the lengths of the episodes
 that ended are also kept in :attr:`LeggedVecEnv.episode_lengths` for the training log, because
@@ -16,8 +17,6 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from sim_twin.policy_io import senses_lin_vel
-
 
 class LeggedVecEnv(VecEnv):
     """A :class:`sim_twin.env.LeggedEnv` as rsl-rl sees it (12 actions, CPU)."""
@@ -30,7 +29,7 @@ class LeggedVecEnv(VecEnv):
         self.device = "cpu"
         self.cfg = inner.cfg.to_dict()
         self.episode_lengths: list[float] = []  #: lengths of the episodes that ended, until cleared
-        self.privileged = not senses_lin_vel(inner.cfg.obs_layout)
+        self.privileged = bool(inner.cfg.privileged)
         self._obs = inner.observe()
 
     @property

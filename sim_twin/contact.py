@@ -45,18 +45,11 @@ class ContactParams:
     trust_ramp_s: float = 0.03  # trust 0 -> 1 after touchdown [s]
 
 
-def leg_trig(q: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(sin, cos), each (B, 4, 4): of each leg's abad, hip, knee and hip + knee angles; ``q`` (B, 4, 3)."""
-    angles = np.empty((q.shape[0], 4, 4)) if out is None else out
-    angles[:, :, :3] = q
-    np.add(q[:, :, 1], q[:, :, 2], out=angles[:, :, 3])
-    return np.sin(angles), np.cos(angles)
-
-
 def normal_force(sin: np.ndarray, cos: np.ndarray, tau: np.ndarray, shanks: np.ndarray) -> np.ndarray:
     """(B, 4) the ground's normal force on each foot [N] from the hip and knee torques (module docstring).
 
-    ``sin``, ``cos`` from :func:`leg_trig`; ``tau`` (B, 4, 3) joint torques, robot order; ``shanks`` (B, 4).
+    ``sin``, ``cos`` from :func:`sim_twin.kinematics.leg_trig`; ``tau`` (B, 4, 3) joint torques, robot order;
+    ``shanks`` (B, 4).
     With ``tau = J^T F`` (F the force the foot applies), the in-plane system is
     ``tau_hip = R Fx + px Fz`` and ``tau_knee = l3 c23 Fx + l3 s23 Fz`` (R = l3 c23 + l2 c2 the leg's reach,
     px = l3 s23 + l2 s2), so the ground's normal force is ``-Fz = (l3 c23 tau_hip - R tau_knee) / (l2 l3 s3)``.
@@ -97,4 +90,4 @@ class ContactDetector:
         return self.trust
 
 
-__all__ = ["ContactDetector", "ContactParams", "leg_trig", "normal_force"]
+__all__ = ["ContactDetector", "ContactParams", "normal_force"]

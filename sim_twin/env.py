@@ -560,7 +560,7 @@ class LeggedEnv:
         gyro = qvel[:, 3:6].copy()
         level, noise = self.cfg.obs_noise, self.imu_noise
         if level > 0:
-            n = self.num_envs
+            n = len(quat)
             quat += self.rng.normal(0.0, level * noise.quat, (n, 4))
             quat /= np.linalg.norm(quat, axis=1, keepdims=True)
             gyro += self.rng.normal(0.0, level * noise.gyro, (n, 3))
@@ -583,7 +583,20 @@ class LeggedEnv:
             self.estimator.update(quat, gyro, acc, q, qd)
             return
         q = q + self.joint_offset
-        self.estimator.update_joints(quat, gyro, acc, q, qd, self.kp * (target - q) - self.kd * qd)
+        tau = self.kp * (target - q) - self.kd * qd
+        self.estimator.update_joints(quat[None], gyro[None], acc[None], q[None], qd[None], tau[None])
+
+    def _own_substeps(self, v_before: np.ndarray, targets: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """The own estimate over T recorded substeps ((T, N, ...), time-major) in one :meth:`OwnEstimator.update_joints`
+        call: each substep's IMU sample, its joints (offsets included) and the robot's ``tau_est`` on its target."""
+        t, n = qpos.shape[:2]
+        v_prev = np.concatenate([v_before[None], qvel[:-1, :, :3]])
+        quat, gyro, acc = self._imu_reading(v_prev.reshape(t * n, 3), qpos.reshape(t * n, -1),
+                                            qvel.reshape(t * n, -1))
+        q = qpos[:, :, 7:] + self.joint_offset
+        qd = qvel[:, :, 6:]
+        tau = self.kp * (targets - q) - self.kd * qd
+        self.estimator.update_joints(quat.reshape(t, n, 4), gyro.reshape(t, n, 3), acc.reshape(t, n, 3), q, qd, tau)
 
     def _estimated_base_lin_vel(self, s: dict) -> np.ndarray:
         """What the policy observes as body-frame linear velocity: the estimate, or ground truth."""
@@ -644,11 +657,8 @@ class LeggedEnv:
         elif self._own:  # an observer only: one rollout, then the estimator over the recorded substeps
             v_before = self.qvel[:, :3].copy()
             rec = self.batch.rollout(cfg.decimation, control=seq, record=("qpos", "qvel"))
-            for k in range(cfg.decimation):
-                qpos, qvel = rec["qpos"][:, k], rec["qvel"][:, k]
-                target = q_des if self.latency_depth == 1 else self._substep_targets(k)
-                self._estimator_substep(v_before, target, qpos, qvel)
-                v_before = qvel[:, :3]
+            targets = [q_des if self.latency_depth == 1 else self._substep_targets(k) for k in range(cfg.decimation)]
+            self._own_substeps(v_before, np.stack(targets), rec["qpos"].swapaxes(0, 1), rec["qvel"].swapaxes(0, 1))
         else:
             for k in range(cfg.decimation):
                 self.ctrl[:] = seq[:, k]

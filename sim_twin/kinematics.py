@@ -18,16 +18,25 @@ _L2 = robot.THIGH_LINK
 _L1S_LIST = _L1S.tolist()
 
 
-def _trig(q: np.ndarray):
+def leg_trig(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sin, cos), each (..., 4, 4): of each leg's abad, hip, knee and hip + knee angles, q (..., 12) robot order.
+    One pass for every function here that takes ``trig`` (the training env shares it between them)."""
     q = np.asarray(q, dtype=np.float64).reshape(*np.shape(q)[:-1], 4, 3)
-    q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
-    q23 = q2 + q3
-    return np.sin(q1), np.cos(q1), np.sin(q2), np.cos(q2), np.sin(q23), np.cos(q23)
+    angles = np.empty((*q.shape[:-1], 4))
+    angles[..., :3] = q
+    np.add(q[..., 1], q[..., 2], out=angles[..., 3])
+    return np.sin(angles), np.cos(angles)
 
 
-def foot_position(q: np.ndarray, shanks: np.ndarray) -> np.ndarray:
-    """Foot centres in the hip frames: q (..., 12) robot order, shanks (4,) -> (..., 4, 3)."""
-    s1, c1, s2, c2, s23, c23 = _trig(q)
+def _trig(q: np.ndarray, trig: tuple[np.ndarray, np.ndarray] | None = None):
+    sin, cos = leg_trig(q) if trig is None else trig
+    return sin[..., 0], cos[..., 0], sin[..., 1], cos[..., 1], sin[..., 3], cos[..., 3]
+
+
+def foot_position(q: np.ndarray, shanks: np.ndarray, trig: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Foot centres in the hip frames: q (..., 12) robot order, shanks (4,) -> (..., 4, 3); ``trig``:
+    :func:`leg_trig` of q, if already computed."""
+    s1, c1, s2, c2, s23, c23 = _trig(q, trig)
     l3 = np.asarray(shanks, dtype=np.float64)
     reach = l3 * c23 + _L2 * c2
     out = np.empty((*s1.shape, 3))
@@ -56,9 +65,29 @@ def foot_jacobian(q: np.ndarray, shanks: np.ndarray) -> np.ndarray:
     return jac
 
 
-def foot_velocity(q: np.ndarray, qd: np.ndarray, shanks: np.ndarray) -> np.ndarray:
-    """Foot velocities in the hip frames, J(q) qd: (..., 12) -> (..., 4, 3)."""
-    return np.einsum("...ij,...j->...i", foot_jacobian(q, shanks), np.reshape(qd, (*np.shape(qd)[:-1], 4, 3)))
+def foot_velocity(q: np.ndarray, qd: np.ndarray, shanks: np.ndarray,
+                  trig: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Foot velocities in the hip frames, J(q) qd: (..., 12) -> (..., 4, 3) (``trig`` as :func:`foot_position`).
+
+    :func:`foot_jacobian`'s rows applied to qd without forming J (the training env calls this for every env
+    at every physics step): with R the leg's reach and p_x its forward reach,
+    dR = -p_x qd2 - l3 s23 qd3, as in :func:`foot_state`.
+    """
+    s1, c1, s2, c2, s23, c23 = _trig(q, trig)
+    qd = np.reshape(qd, (*np.shape(qd)[:-1], 4, 3))
+    d1, d2, d3 = qd[..., 0], qd[..., 1], qd[..., 2]
+    l3 = np.asarray(shanks, dtype=np.float64)
+    l3s23, l3c23 = l3 * s23, l3 * c23
+    reach = l3c23 + _L2 * c2
+    px = l3s23 + _L2 * s2
+    py = _L1S * c1 + s1 * reach
+    pz = _L1S * s1 - c1 * reach
+    dreach = -px * d2 - l3s23 * d3
+    out = np.empty((*s1.shape, 3))
+    out[..., 0] = reach * d2 + l3c23 * d3
+    out[..., 1] = -pz * d1 + s1 * dreach
+    out[..., 2] = py * d1 - c1 * dreach
+    return out
 
 
 def foot_state(q: np.ndarray, qd: np.ndarray, shanks: np.ndarray) -> tuple[list[float], list[float]]:

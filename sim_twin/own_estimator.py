@@ -40,8 +40,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_twin import kinematics, robot
-from sim_twin.contact import ContactDetector, ContactParams, leg_trig, normal_force
+from sim_twin.contact import ContactDetector, ContactParams, normal_force
 from sim_twin.estimator import CONTROLLER_DT, GRAVITY, KFParams, _skew, quat_to_rot, quat_to_rpy
+from sim_twin.kinematics import leg_trig
 
 _P0 = 1.0  # initial velocity variance [(m/s)^2]: the first trusted feet set the estimate
 
@@ -71,6 +72,21 @@ class OwnEstimate:
     trust: np.ndarray = field(default_factory=lambda: np.zeros((1, 4)))
 
 
+@dataclass
+class Measurement:
+    """What the sensors give one update, before the filter (each (N, ...), N = B or T x B rows)."""
+
+    rot: np.ndarray  # body -> world (N, 3, 3)
+    omega: np.ndarray  # body rates (N, 3)
+    a_world: np.ndarray  # the body's acceleration, world (N, 3)
+    force: np.ndarray  # each foot's normal force (N, 4)
+    height: np.ndarray  # each foot along world up, from the trunk (N, 4)
+    odo: np.ndarray  # each foot's odometry, world (N, 4, 3)
+
+    def rows(self, sel: slice) -> Measurement:
+        return Measurement(*(getattr(self, f)[sel] for f in ("rot", "omega", "a_world", "force", "height", "odo")))
+
+
 class OwnEstimator:
     """The contact-aided velocity estimate for B robots (module docstring).
 
@@ -92,10 +108,10 @@ class OwnEstimator:
         kf = params.kf
         self._q = dt * 9.8 / 20.0 * kf.imu_process_noise_velocity
         self._r = kf.foot_sensor_noise_velocity * controller_dt / dt  # sampled white noise: the robot's bandwidth
-        self._angles = np.empty((batch, 4, 4))
         self._w_shank = np.empty((batch, 4, 3))
         self._unyaw = np.tile(np.eye(3), (batch, 1, 1))  # rotation removing each robot's first yaw reading
         self._fresh = np.ones(batch, dtype=bool)
+        self._any_fresh = True
         self.v_world = np.zeros((batch, 3))
         self.variance = np.full((batch, 1), _P0)
         self.position = np.zeros((batch, 3))
@@ -109,6 +125,7 @@ class OwnEstimator:
         sel = slice(None) if ids is None else ids
         self.contact.reset(ids)
         self._fresh[sel] = True
+        self._any_fresh = True
         self.v_world[sel] = 0.0
         self.variance[sel] = _P0
         self.position[sel] = 0.0
@@ -126,40 +143,66 @@ class OwnEstimator:
         return self.weights > 0.0
 
     def update_joints(self, quat, gyro, acc, q, qd, tau) -> None:
-        """As :meth:`update`, with the feet's p and v from the leg kinematics (the training environment)."""
-        q = np.reshape(q, (self.batch, 12))
-        self.update(quat, gyro, acc, q, qd, tau, kinematics.foot_position(q, self.shanks),
-                    kinematics.foot_velocity(q, qd, self.shanks))
+        """:meth:`update` for ``T`` consecutive updates at once, with the feet's p and v from the leg kinematics
+        (the training environment: the physics substeps of one policy step).  Every argument is (T, B, n); the
+        measurements of all T are computed in one pass (:meth:`measure`), then corrected in order."""
+        t, b = np.shape(q)[0], self.batch
+        q = np.reshape(q, (t * b, 12))
+        qd = np.reshape(qd, (t * b, 12))
+        shanks = np.tile(self.shanks, (t, 1))
+        trig = leg_trig(q)
+        m = self.measure(np.reshape(quat, (t * b, 4)), np.reshape(gyro, (t * b, 3)), np.reshape(acc, (t * b, 3)),
+                         q, qd, np.reshape(tau, (t * b, 12)), kinematics.foot_position(q, shanks, trig),
+                         kinematics.foot_velocity(q, qd, shanks, trig), trig)
+        for k in range(t):
+            self.correct(m.rows(slice(k * b, (k + 1) * b)))
 
     def update(self, quat, gyro, acc, q, qd, tau, p, v) -> None:
         """One update from an IMU sample (quat w, x, y, z; gyro [rad/s]; accelerometer [m/s^2], body frame)
-        and one ``leg_control_data`` (q, qd, tau_est (B, 12); foot p, v in the hip frames (B, 4, 3) or (B, 12)).
+        and one ``leg_control_data`` (q, qd, tau_est (B, 12); foot p, v in the hip frames (B, 4, 3) or (B, 12)),
+        all float64 arrays.
         Results: :attr:`v_body`, :attr:`v_world`, :attr:`position`, :attr:`weights` (and :meth:`estimate`)."""
-        b, prm = self.batch, self.params
-        quat = np.reshape(quat, (b, 4))
-        q, qd, tau = np.reshape(q, (b, 4, 3)), np.reshape(qd, (b, 4, 3)), np.reshape(tau, (b, 4, 3))
-        if self._fresh.any():
-            self._zero_yaw(quat)
-        rot = self._unyaw @ quat_to_rot(quat)  # body -> world, the first yaw removed
+        self.correct(self.measure(quat, gyro, acc, q, qd, tau, p, v))
+
+    def measure(self, quat, gyro, acc, q, qd, tau, p, v, trig=None) -> Measurement:
+        """What one update measures, from the sensors alone (no filter state): orientation, the world
+        acceleration, each foot's normal force, height and odometry (module docstring, steps 1-3).  Rows:
+        B robots, or T x B (T updates of B robots, time-major), so a batch of updates costs one pass.  ``trig``:
+        :func:`sim_twin.kinematics.leg_trig` of q, if already computed."""
+        n = q.size // 12
+        t = n // self.batch
+        quat = quat.reshape(n, 4)
+        q, qd, tau = q.reshape(n, 4, 3), qd.reshape(n, 4, 3), tau.reshape(n, 4, 3)
+        if self._any_fresh:
+            self._zero_yaw(quat[:self.batch])
+        unyaw = self._unyaw if t == 1 else np.tile(self._unyaw, (t, 1, 1))
+        hips, shanks = (self.hips, self.shanks) if t == 1 else (np.tile(self.hips, (t, 1, 1)),
+                                                                  np.tile(self.shanks, (t, 1)))
+        rot = unyaw @ quat_to_rot(quat)  # body -> world, the first yaw removed
         up = rot[:, 2]  # the world's up axis in body coordinates
-        omega = np.reshape(gyro, (b, 3))
-        r = self.hips + np.reshape(p, (b, 4, 3))  # the feet from the trunk's origin, body frame
-        sin, cos = leg_trig(q, self._angles)
+        omega = gyro.reshape(n, 3)
+        r = hips + p.reshape(n, 4, 3)  # the feet from the trunk's origin, body frame
+        sin, cos = leg_trig(q.reshape(n, 12)) if trig is None else trig
         height = (r @ up[:, :, None])[:, :, 0]
-        trust = self.contact.update(normal_force(sin, cos, tau, self.shanks), height)
         # each foot's odometry: the rolling sphere, minus the foot's motion relative to the trunk (module docstring)
-        w_shank = self._w_shank
+        w_shank = self._w_shank if t == 1 else np.empty((n, 4, 3))
         w_shank[:, :, 0] = qd[:, :, 0]
         pitch = -(qd[:, :, 1] + qd[:, :, 2])  # hip and knee turn the shank about the leg plane's -y
         np.multiply(cos[:, :, 0], pitch, out=w_shank[:, :, 1])
         np.multiply(sin[:, :, 0], pitch, out=w_shank[:, :, 2])
         w_shank += omega[:, None, :]
-        odo = prm.foot_radius * (w_shank @ _skew(up)) + r @ _skew(omega) - np.reshape(v, (b, 4, 3))
-        odo = odo @ rot.swapaxes(1, 2)  # (B, 4, 3) world
-        # predict with the accelerometer, then correct with the feet that pass the slip gate
-        a_world = (rot @ np.reshape(acc, (b, 3, 1)))[:, :, 0]
+        odo = self.params.foot_radius * (w_shank @ _skew(up)) + r @ _skew(omega) - v.reshape(n, 4, 3)
+        a_world = (rot @ acc.reshape(n, 3, 1))[:, :, 0]
         a_world[:, 2] -= GRAVITY
-        vw = self.v_world + self.dt * a_world
+        return Measurement(rot, omega, a_world, normal_force(sin, cos, tau, shanks), height,
+                           odo @ rot.swapaxes(1, 2))
+
+    def correct(self, m: Measurement) -> None:
+        """The filter's half of one update (steps 2, 4, 5): contact, predict, slip gate, correct, integrate."""
+        prm = self.params
+        trust = self.contact.update(m.force, m.height)
+        odo = m.odo
+        vw = self.v_world + self.dt * m.a_world
         var = self.variance + self._q
         err = odo[:, :, :2] - vw[:, None, :2]
         limit = prm.gate + 3.0 * np.sqrt(var)
@@ -173,8 +216,8 @@ class OwnEstimator:
         self.v_world = vw + gain * (mean - vw)
         self.variance = var - gain * var
         self.position += self.dt * self.v_world
-        self.v_body = (self.v_world[:, None, :] @ rot)[:, 0]
-        self.rot, self.omega_body, self.weights, self._height = rot, omega, w, height
+        self.v_body = (self.v_world[:, None, :] @ m.rot)[:, 0]
+        self.rot, self.omega_body, self.weights, self._height = m.rot, m.omega, w, m.height
 
     def _zero_yaw(self, quat: np.ndarray) -> None:
         """The robot's orientation estimator removes the first reading's yaw: so does this one."""
@@ -184,6 +227,7 @@ class OwnEstimator:
         self._unyaw[fresh] = np.stack([np.stack([c, s, 0 * c], 1), np.stack([-s, c, 0 * c], 1),
                                        np.stack([0 * c, 0 * c, 1 + 0 * c], 1)], 1)
         self._fresh[fresh] = False
+        self._any_fresh = False
 
     def estimate(self) -> OwnEstimate:
         """The last update as ``state_estimator`` fields: z is the trunk's height above the trusted feet's centres
@@ -274,4 +318,5 @@ class StreamEstimate:
                 "omegaBody": e.omega_body[0], "omegaWorld": e.omega_world[0], "quat": e.quat[0]}
 
 
-__all__ = ["OwnEstimate", "OwnEstimator", "OwnParams", "StreamEstimate", "imu_sample", "rot_to_quat", "rot_to_rpy"]
+__all__ = ["Measurement", "OwnEstimate", "OwnEstimator", "OwnParams", "StreamEstimate", "imu_sample", "rot_to_quat",
+           "rot_to_rpy"]

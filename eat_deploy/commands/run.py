@@ -202,12 +202,16 @@ def bench_loop(
         "--foxglove", help="One run with the Foxglove live view wired in and a client subscribed, its publishing "
         "switched off and on every second: the figures of both conditions and their difference (needs the "
         "foxglove extra, foxglove-sdk).")] = False,
+    compare_estimator: Annotated[bool, typer.Option(
+        "--compare-estimator", help="One run under --velocity robot with the own velocity estimate's updates "
+        "switched off and on every second: its cost on the loop, both conditions and their difference.")] = False,
 ) -> None:
     """Control-loop timing against the twin (twin in a thread, memq://, never the network).
 
     Exits with the controller's exit code (else 1) when it measured nothing (the policy refused the shape,
     no policy step), saying why in one line.
     """
+    from eat_deploy.control.bench import compare_estimator as compare_own
     from eat_deploy.control.bench import compare_live, measure_loop
     from eat_deploy.control.setup import default_embodiment, parse_embodiment, resolve_policy
 
@@ -215,10 +219,15 @@ def bench_loop(
         raise UserError("--seconds must be positive")
     pol = resolve_policy(policy, allow_stand_fallback=True)
     e = parse_embodiment(embodiment) if embodiment is not None else default_embodiment(pol)
+    if foxglove and compare_estimator:
+        raise UserError("--foxglove and --compare-estimator are two separate runs: give one")
     if foxglove:
         import eat_deploy.live.server  # noqa: F401 - a missing [foxglove] extra stops here, in one line
 
         result = compare_live(seconds, pol, embodiment=e, rt_priority=rt_priority)
+        run = result["run"]
+    elif compare_estimator:
+        result = compare_own(seconds, pol, embodiment=e, rt_priority=rt_priority)
         run = result["run"]
     else:
         result = run = measure_loop(seconds, pol, embodiment=e, rt_priority=rt_priority)
@@ -236,7 +245,7 @@ def bench_loop(
               file=sys.stderr)
     if json_out:
         print(json.dumps(result), flush=True)
-    elif foxglove:
+    elif foxglove or compare_estimator:
         _print_comparison(result)
     else:
         for k, v in result.items():
@@ -247,14 +256,17 @@ def bench_loop(
 def _print_comparison(result: dict) -> None:
     from eat_deploy.control.bench import COMPARED
 
-    run, plain, live, diff = result["run"], result["plain"], result["foxglove"], result["difference"]
+    run, diff = result["run"], result["difference"]
+    first, second = (k for k in result if k not in ("run", "difference", "alternate_s"))
+    what = "the live view publishing" if second == "foxglove" else "the own velocity estimate updating"
     print(f"one run of {run['seconds']} s under {run['policy']!r}, embodiment {run['embodiment']}, rt priority "
-          f"{run['rt_priority']}; the live view publishing in every other {result['alternate_s']:g} s")
-    print(f"{'':>26}  {'plain':>10}  {'foxglove':>10}  {'difference':>10}")
+          f"{run['rt_priority']}; {what} in every other {result['alternate_s']:g} s")
+    print(f"{'':>26}  {first:>10}  {second:>10}  {'difference':>10}")
     for k in ("policy_steps", *COMPARED):
-        print(f"{k:>26}  {plain.get(k)!s:>10}  {live.get(k)!s:>10}  {diff.get(k, '')!s:>10}")
-    print(f"{'live view':>26}  {run['live_frames']} frames published (flush p50 {run['live_flush_p50_ms']} ms, "
-          f"p99 {run['live_flush_p99_ms']} ms), {run['client_messages']} messages received by the client")
+        print(f"{k:>26}  {result[first].get(k)!s:>10}  {result[second].get(k)!s:>10}  {diff.get(k, '')!s:>10}")
+    if second == "foxglove":
+        print(f"{'live view':>26}  {run['live_frames']} frames published (flush p50 {run['live_flush_p50_ms']} ms, "
+              f"p99 {run['live_flush_p99_ms']} ms), {run['client_messages']} messages received by the client")
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -53,7 +53,9 @@ class TwinThread(threading.Thread):
         from sim_twin.twin import TWIN_DT, Twin
 
         self.lc = lc_twin
-        self.server = TwinServer(Twin(embodiment, dt=TWIN_DT), lc_twin)
+        # ground truth on state_estimator: the controller observes its own estimate, and the robot's filter would
+        # cost this thread (the controller's process) 175 us a tick
+        self.server = TwinServer(Twin(embodiment, dt=TWIN_DT, estimator="cheater"), lc_twin)
         self.stop = threading.Event()
         self.overruns = 0
         self.ticks = 0
@@ -79,7 +81,7 @@ class TwinThread(threading.Thread):
 
 def measure_loop(
     seconds: float = 60.0, policy=None, embodiment: Embodiment | None = None, rt_priority: int = 0, live=None,
-    on_step=None,
+    on_step=None, velocity: str = "own",
 ) -> dict:
     """Run the realtime controller against the twin thread for ``seconds`` under the policy.
 
@@ -98,7 +100,8 @@ def measure_loop(
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0002)
     twin = TwinThread(lc_twin, e)
-    ctrl = Controller(lc_ctrl, policy, e, ControllerConfig(seconds=seconds, auto_go=True), clock=time.monotonic)
+    config = ControllerConfig(seconds=seconds, auto_go=True, velocity=velocity)
+    ctrl = Controller(lc_ctrl, policy, e, config, clock=time.monotonic)
     if live is not None:
         from eat_deploy.live.scene import INCOMING
 
@@ -159,17 +162,16 @@ ALTERNATE_S = 1.0
 
 
 class Alternation:
-    """The runner's on_step of :func:`compare_live`: the live view publishes in every other ``period``-long block,
-    and each policy step's figures go to the condition it ran under (the condition changes only here, so the
-    steps since the previous call all ran under the one set then)."""
+    """The runner's on_step of a side-by-side run: a feature is on in every other ``period``-long block
+    (``switch(ctrl, on)`` turns it on or off), and each policy step's figures go to the condition it ran under
+    (the condition changes only here, so the steps since the previous call all ran under the one set then)."""
 
-    def __init__(self, live, period: float = ALTERNATE_S) -> None:
-        self.live, self.period = live, period
-        self._publish = live.after()  # as run publishes: the frame on the next state after the step
+    def __init__(self, switch, names: tuple[str, str], period: float = ALTERNATE_S) -> None:
+        self.switch, self.names, self.period = switch, names, period
         self.on = False
         self.t0: float | None = None
         self.pools = {c: {"state_to_command_ms": [], "lateness_ms": [], "inference_ms": [], "skipped_periods": 0,
-                          "policy_steps": 0} for c in ("plain", "foxglove")}
+                          "policy_steps": 0} for c in names}
         self._seen = (0, 0, 0, 0)
 
     def __call__(self, ctrl) -> None:
@@ -179,7 +181,7 @@ class Alternation:
         if policy and self.t0 is None:
             self.t0 = time.monotonic()
         if policy and self._seen[0] > 0:  # samples of this block's condition (the first step's warm-up left out)
-            pool = self.pools["foxglove" if self.on else "plain"]
+            pool = self.pools[self.names[self.on]]
             pool["state_to_command_ms"] += st.state_to_command_ms[self._seen[0]:now[0]]
             pool["lateness_ms"] += st.lateness_ms[self._seen[1]:now[1]]
             pool["inference_ms"] += st.inference_ms[self._seen[2]:now[2]]
@@ -188,9 +190,7 @@ class Alternation:
         self._seen = now
         if self.t0 is not None:
             self.on = int((time.monotonic() - self.t0) / self.period) % 2 == 1
-        self.live.paused = not self.on
-        if self.on:
-            self._publish(ctrl)
+        self.switch(ctrl, self.on)
 
     def figures(self, condition: str) -> dict:
         from eat_deploy.control.controller import MISS_LATENESS_S
@@ -209,6 +209,38 @@ class Alternation:
             "inference_p99_ms": pct(p["inference_ms"], 99),
         }
 
+    def result(self, run: dict) -> dict:
+        """The run, either condition's figures and their difference (second - first)."""
+        off, on = (self.figures(c) for c in self.names)
+        return {"run": run, self.names[0]: off, self.names[1]: on,
+                "difference": {k: _minus(on.get(k), off.get(k)) for k in COMPARED}, "alternate_s": self.period}
+
+
+def live_switch(live):
+    """:class:`Alternation`'s switch for the live view: it publishes (as run does, on the next state) when on."""
+    publish = live.after()
+
+    def switch(ctrl, on: bool) -> None:
+        live.paused = not on
+        if on:
+            publish(ctrl)
+    return switch
+
+
+def estimator_switch(ctrl, on: bool) -> None:
+    """:class:`Alternation`'s switch for the own velocity estimate: updated on every leg message when on, not at all
+    when off (the run observes the robot's estimate throughout, so only the cost changes)."""
+    ctrl.state.velocity = ctrl.velocity if on else None
+
+
+def compare_estimator(seconds: float, policy=None, embodiment: Embodiment | None = None,
+                      rt_priority: int = 0) -> dict:
+    """One run of ``2 * seconds`` under ``--velocity robot`` with the own estimate's updates switched off and on every
+    second (:class:`Alternation`): its cost on the control loop, side by side."""
+    alternation = Alternation(estimator_switch, ("without", "estimator"))
+    run = measure_loop(2 * seconds, policy, embodiment, rt_priority, on_step=alternation, velocity="robot")
+    return alternation.result(run)
+
 
 def compare_live(seconds: float, policy=None, embodiment: Embodiment | None = None, rt_priority: int = 0,
                  subscribe_timeout: float = 20.0) -> dict:
@@ -220,7 +252,7 @@ def compare_live(seconds: float, policy=None, embodiment: Embodiment | None = No
     live = LiveView(port=0, embodiment=embodiment or STOCK, name="eat-deploy bench loop")
     client = subprocess.Popen([sys.executable, "-m", "eat_deploy.live.client", str(live.port), str(2 * seconds + 120)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    alternation = Alternation(live)
+    alternation = Alternation(live_switch(live), ("plain", "foxglove"))
     try:
         end = time.monotonic() + subscribe_timeout
         while not live.watched() and time.monotonic() < end and client.poll() is None:
@@ -239,9 +271,7 @@ def compare_live(seconds: float, policy=None, embodiment: Embodiment | None = No
     received = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
     run["client_messages"] = received.get("messages", 0)
     run["client_topics"] = received.get("topics", {})
-    plain, with_live = alternation.figures("plain"), alternation.figures("foxglove")
-    diff = {k: _minus(with_live.get(k), plain.get(k)) for k in COMPARED}
-    return {"run": run, "plain": plain, "foxglove": with_live, "difference": diff, "alternate_s": ALTERNATE_S}
+    return alternation.result(run)
 
 
 def _live_figures(live, frames0: int) -> dict:

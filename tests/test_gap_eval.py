@@ -27,9 +27,9 @@ def twin_of(text: str, **kw) -> Twin:
 
 # --- parsing -------------------------------------------------------------------------------------------------
 def test_parse_good_values_and_labels():
-    p = parse_perturb("latency_ms=20, knee_gain=1.6,estimator=robot")
-    assert p.values == {"latency_ms": 20.0, "knee_gain": 1.6, "estimator": "robot"}
-    assert p.label == "latency_ms=20,knee_gain=1.6,estimator=robot"
+    p = parse_perturb("latency_ms=20, knee_gain=1.6,velocity=robot")
+    assert p.values == {"latency_ms": 20.0, "knee_gain": 1.6, "velocity": "robot"}
+    assert p.label == "latency_ms=20,knee_gain=1.6,velocity=robot"
     assert parse_perturb(p.label) == p
     sill = parse_perturb("terrain=sill").terrain()
     assert sill.kind == "sill" and sill.sill_height == pytest.approx(0.04)  # the documented default
@@ -102,7 +102,7 @@ def test_friction_payload_and_offset():
 
 def test_imu_bias_tilts_every_orientation_reading():
     for est in ("cheater", "robot"):
-        nominal, tilted = twin_of(f"estimator={est}"), twin_of(f"estimator={est},imu_bias_deg=3")
+        nominal, tilted = twin_of("", estimator=est), twin_of("imu_bias_deg=3", estimator=est)
         pitch = tilted.state().rpy[1] - nominal.state().rpy[1]
         assert math.degrees(pitch) == pytest.approx(3.0, abs=0.05)
     assert math.degrees(tilted.imu()[5] - nominal.imu()[5]) == pytest.approx(3.0, abs=0.05)
@@ -114,8 +114,8 @@ def test_joint_offset_is_on_the_readings_not_the_joints():
     assert np.allclose(off.data.qpos, nominal.data.qpos)
 
 
-def test_robot_estimator_reports_the_estimate_not_truth():
-    twin = twin_of("estimator=robot")
+def test_the_twin_reports_the_robots_estimate_not_truth():
+    twin = twin_of("")
     assert twin.estimator == "robot"
     twin.push(np.array([1.0, 0.0, 0.0]))
     twin.step(8)
@@ -123,7 +123,7 @@ def test_robot_estimator_reports_the_estimate_not_truth():
     s = twin.state()
     assert np.allclose(s.v_world, twin._estimate["v_world"])
     assert abs(s.v_world[0] - truth) > 0.05
-    cheat = twin_of("")
+    cheat = twin_of("").with_params(estimator="cheater")
     cheat.push(np.array([1.0, 0.0, 0.0]))
     cheat.step(8)
     assert cheat.state().v_world[0] == pytest.approx(cheat.data.qvel[0], abs=1e-9)

@@ -35,6 +35,13 @@ def policy_label(spec: str, taken: set[str]) -> str:
     return label
 
 
+def trained_estimator(spec) -> str:
+    """The training env's estimator that gives a policy the velocity source it was trained on."""
+    from sim_twin.policy_io import ESTIMATOR_SOURCE
+
+    return {v: k for k, v in ESTIMATOR_SOURCE.items()}.get(spec.velocity_source or "truth", "cheater")
+
+
 def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: int, nthread: int,
             on_step=None, command=None, rand=None, env_overrides: dict | None = None) -> dict[str, np.ndarray]:
     """First-episode return, distance and fall flag of ``agents`` robots per shape: arrays (cells, agents).
@@ -45,7 +52,9 @@ def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: i
     robot (default: the forward command); a policy without the command block walks at its own fixed one.
     ``rand`` replaces the randomisation ``noisy`` picks and ``env_overrides`` replace :class:`EnvConfig` fields
     (``Randomization.off()``, no observation noise and the controller's tilt trip: the nominal twin that
-    ``eat-deploy policy envelope`` measures).
+    ``eat-deploy policy envelope`` measures).  The base velocity a policy observes is the source it was
+    trained on (its ``velocity_source``: ground truth for the bundled v1 policies, the own estimate for v3
+    ones) unless ``env_overrides["estimator"]`` says otherwise.
     """
     from eat_deploy.control.batched_step import ClampedEnv
     from eat_deploy.control.policy_step import ObsSpec, act_batch
@@ -54,8 +63,10 @@ def rollout(policy, shapes, agents: int, *, noisy: bool, seconds: float, seed: i
     emb = [e for e in shapes for _ in range(agents)]
     if rand is None:
         rand = Randomization().noisy() if noisy else Randomization()
-    cfg = EnvConfig(**{"episode_s": seconds, "obs_noise": 1.0, "nthread": nthread, **(env_overrides or {})})
-    env = ClampedEnv(emb, ObsSpec.of(policy), cfg=cfg, rand=rand, seed=seed, command=command)
+    spec = ObsSpec.of(policy)
+    cfg = EnvConfig(**{"episode_s": seconds, "obs_noise": 1.0, "nthread": nthread,
+                       "estimator": trained_estimator(spec), **(env_overrides or {})})
+    env = ClampedEnv(emb, spec, cfg=cfg, rand=rand, seed=seed, command=command)
     n, steps = env.num_envs, env.max_episode_length
     obs = env.reset()
     policy.reset(emb)

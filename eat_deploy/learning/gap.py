@@ -48,7 +48,9 @@ NUMBERS: dict[str, tuple[float, float, str]] = {
     "rough_cm": (0.0, 20.0, "tile height range of terrain=rough [cm]"),
     "sill_cm": (0.0, 30.0, "sill height of terrain=sill [cm]"),
 }
-WORDS: dict[str, tuple[str, ...]] = {"estimator": ("cheater", "robot"), "terrain": ("flat", "rough", "sill")}
+#: ``velocity``: what the controller's policy observes (``run --velocity``); the twin always publishes the robot's
+#: own estimate on state_estimator, as the robot does
+WORDS: dict[str, tuple[str, ...]] = {"velocity": ("own", "robot"), "terrain": ("flat", "rough", "sill")}
 KEYS = (*NUMBERS, *WORDS)
 DEFAULT_ROUGH_CM = 2.0
 DEFAULT_SILL_CM = 4.0
@@ -63,7 +65,7 @@ GAP_SUITE: tuple[tuple[str, str], ...] = (
     ("payload_kg=1,payload_x_m=0.1", "at the CoM"),
     ("imu_bias_deg=3", "0 deg"),
     ("joint_offset_rad=0.05", "0 rad"),
-    ("estimator=robot", "ground truth"),
+    ("velocity=robot", "the own estimate (v1 policies: ground truth)"),
     ("terrain=rough,rough_cm=2", "flat"),
     ("terrain=sill,sill_cm=4", "flat"),
 )
@@ -105,8 +107,6 @@ class Perturbation:
               "joint_offset": v.get("joint_offset_rad", 0.0)}
         if "knee_gain" in v or "kp_scale" in v:
             kw["actuator"] = ActuatorParams(kp_scale=knee * v.get("kp_scale", 1.0), kd_scale=knee.astype(float))
-        if "estimator" in v:
-            kw["estimator"] = v["estimator"]
         return kw
 
     @property
@@ -180,10 +180,12 @@ def run_episode(policy, embodiment, perturbation: Perturbation, *, seconds: floa
     from sim_twin import robot
     from sim_twin.twin import TWIN_DT, SensorNoise, Twin
 
-    twin = Twin(embodiment, dt=TWIN_DT, noise=SensorNoise(), seed=seed, **perturbation.twin_kwargs(seed))
+    twin = Twin(embodiment, dt=TWIN_DT, noise=SensorNoise(), seed=seed, estimator="robot",
+                **perturbation.twin_kwargs(seed))
     loop, ctrl, server, _ = build_in_process(
         policy, embodiment, seconds=seconds, twin=twin,
-        config_overrides={"allow_extrapolation": allow_extrapolation, "command": command})
+        config_overrides={"allow_extrapolation": allow_extrapolation, "command": command,
+                          "velocity": perturbation.values.get("velocity", "own")})
     x0 = float(twin.base_position[0])
     sill = perturbation.sill_far_x
     feet = [twin.model.site(f"{leg}_foot").id for leg in robot.LEGS]

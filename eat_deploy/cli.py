@@ -63,7 +63,7 @@ COMMAND_MODULES = [
     "eat_deploy.commands.demo",
     "eat_deploy.commands.evolve",
     "eat_deploy.commands.learning",
-    "eat_deploy.commands.replay", "eat_deploy.commands.calibrate",
+    "eat_deploy.commands.replay", "eat_deploy.commands.estimator", "eat_deploy.commands.calibrate",
     "eat_deploy.commands.policy", "eat_deploy.commands.guard", "eat_deploy.commands.faults",
 ]
 

@@ -50,7 +50,7 @@ MEANINGS: dict[ExitCode, str] = {
     ExitCode.OVERRUN: "run: one policy inference took longer than 50 ms",
     ExitCode.DAMAGED_LOG: "the input log is damaged; its readable part was used",
     ExitCode.POLICY_DIFFERS: "replay --check-policy: the re-run policy differs from the log by more than --tolerance",
-    ExitCode.NOTHING_TO_COMPARE: "replay --check-policy or --twin: the log holds nothing to compare",
+    ExitCode.NOTHING_TO_COMPARE: "replay --check-policy, --twin or estimate: the log holds nothing to compare",
     ExitCode.TAKEOVER: "guard: took over with a soft stop (the reason is in --json and eat_guard_status); run: "
                        "stopped because the guard took over",
     ExitCode.STALE_IMU: "run and demo: the IMU stream (microstrain) went stale (older than 50 ms) during the run: the "

@@ -101,13 +101,14 @@ def extract(events: Iterable, command_channel: str = COMMAND_CHANNEL) -> Traject
 
 def make_twin(params: dict | None = None, embodiment=None, base: str = "free"):
     """A twin with ``params`` (keyword arguments of Twin, as load_twin_params returns them),
-    free or held on a stand (``base`` ``"fixed"``)."""
+    free or held on a stand (``base`` ``"fixed"``).  Its ``state_estimator`` is ground truth unless ``params``
+    say otherwise: a replay compares joints, and a log it makes can seed a free base from it."""
     from sim_twin.embodiment import STOCK
     from sim_twin.twin import Twin
 
     if base not in BASES:
         raise ValueError(f"base must be free or fixed, got {base!r}")
-    return Twin(embodiment or STOCK, fixed_base=base == "fixed", **dict(params or {}))
+    return Twin(embodiment or STOCK, fixed_base=base == "fixed", **{"estimator": "cheater", **dict(params or {})})
 
 
 def segments(traj: Trajectory, segment_s: float, start_s: float = 0.0, end_s: float | None = None,

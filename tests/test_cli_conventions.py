@@ -141,6 +141,7 @@ FILE_OUTPUTS = {
     "calibrate twin --out": ["calibrate", "twin", "{log}", "--out", "{out}"],
     "calibrate excite --log": ["calibrate", "excite", "--simulate", "--log", "{out}"],
     "replay --export-mcap": ["replay", "{log}", "--export-mcap", "{out}"],
+    "replay estimate --plot": ["replay", "estimate", "{log}", "--plot", "{out}"],
     "evolve compare --plot": ["evolve", "compare", "--policy", "stand", "--out", "{tmp}/cmp", "--plot", "{out}"],
     "evolve compare --results-md": ["evolve", "compare", "--policy", "stand", "--out", "{tmp}/cmp", "--results-md",
                                     "{out}"],

@@ -1,4 +1,8 @@
-"""``eat-deploy replay LOG``: summarise, republish, re-check the policy, plot, export, drive the twin.
+"""``eat-deploy replay LOG``: summarise, republish, re-check the policy, plot, export, drive the twin;
+``eat-deploy replay estimate LOG``: recompute the own velocity estimate and its error.
+
+``replay`` is a group whose default command (hidden, ``replay summary``) takes ``LOG`` and the options
+when the first word is not a subcommand (:func:`eat_deploy.cli_common.default_command_group`).
 
 Exit codes (:class:`eat_deploy.exit_codes.ExitCode`, docs/robot.md), the first that applies:
 USAGE (2), POLICY_DIFFERS (9), NOTHING_TO_COMPARE (10), DAMAGED_LOG (8), ERROR (1, in one line;
@@ -51,7 +55,11 @@ def replay(
     = 0.5,
     debug: Annotated[bool, typer.Option(help="Show tracebacks of internal errors.")] = False,
 ) -> None:
-    """Read an LCM log: summary, damage report, and optionally republish / check / plot / export / twin."""
+    """Read an LCM log: summary, damage report, and optionally republish / check / plot / export / twin.
+
+    Subcommand: eat-deploy replay estimate LOG recomputes the own velocity estimate from the log's leg data and
+    IMU, with its error against the twin's ground truth or the robot's state_estimator (docs/replay.md).
+    """
     import sys
 
     from rich.console import Console
@@ -224,7 +232,8 @@ def _embodiment(text: str | None, events):
     steps, _ = extract_steps(events)
     if steps:
         try:
-            return Embodiment.from_sequence(steps[0].embodiment)
+            # float32 on the wire: round to the micrometre (as the twin does), so 0.195 stays 0.195
+            return Embodiment.from_sequence([round(float(v), 6) for v in steps[0].embodiment])
         except EmbodimentError as exc:
             raise UserError(f"the log's telemetry embodiment: {exc}; pass --embodiment T,F,H") from None
     return default_embodiment()
@@ -240,5 +249,101 @@ def _json_default(v):
     return str(v)
 
 
+def estimate(
+    log: Annotated[Path, typer.Argument(help="LCM log with leg_control_data and microstrain (eat-deploy run --log).")],
+    json_out: Json = False,
+    plot: Annotated[Path | None, typer.Option(
+        help="Write one PNG: vx, vy (recomputed and the reference) and the four feet's contact over time.")] = None,
+    embodiment: Annotated[str | None, typer.Option(help="T,F,H of the robot (default: the telemetry's, else "
+                                                   "stock).")] = None,
+    debug: Annotated[bool, typer.Option(help="Show tracebacks of internal errors.")] = False,
+) -> None:
+    """Recompute the own velocity estimate from a log's leg data and IMU, with its error (docs/replay.md).
+
+    The error is taken against the twin's ground truth where the log has it, else against the robot's
+    state_estimator; and the recomputation is compared with the logged eat_estimate.
+
+    Exit codes: USAGE (2), NOTHING_TO_COMPARE (10: no leg data or no IMU), DAMAGED_LOG (8), ERROR (1), else OK.
+    """
+    import sys
+
+    from rich.console import Console
+
+    console = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 160)
+    try:
+        code = _estimate(console, log, json_out, plot, embodiment)
+    except (UserError, typer.Exit, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - one line, never a traceback (unless --debug)
+        if debug:
+            raise
+        console.print(f"[bold red]error:[/] internal error: {type(exc).__name__}: {exc} (--debug for details)")
+        raise typer.Exit(ExitCode.ERROR) from None
+    raise typer.Exit(code)
+
+
+def _estimate(console, log, json_out, plot, embodiment) -> int:
+    from eat_deploy.replay.estimate import NothingToCompare, evaluate
+    from eat_deploy.replay.estimate import plot as do_plot
+    from eat_deploy.replay.reader import scan_user_log
+
+    if plot is not None:
+        check_writable(plot, "plot")
+    scan = scan_user_log(log)
+    events = scan.events
+    e = _embodiment(embodiment, events)
+    try:
+        out, rec, series = evaluate(events, e)
+    except NothingToCompare as exc:
+        raise UserError(f"replay estimate: {exc}", ExitCode.NOTHING_TO_COMPARE) from None
+    code = ExitCode.DAMAGED_LOG if scan.damaged else ExitCode.OK
+    out["log"] = str(log)
+    out["damaged"] = scan.damaged
+    if plot is not None:
+        out["plot"] = do_plot(rec, series, out["reference_kind"], plot)
+    out["exit_code"] = int(code)
+    if json_out:
+        print(json.dumps(_finite(out), default=_json_default, allow_nan=False), flush=True)
+        return code
+    _print_estimate(out)
+    return code
+
+
+def _print_estimate(out: dict) -> None:
+    """The error table on stdout (warnings on stderr)."""
+    import sys
+
+    print(f"own estimate: {out['updates']} updates from {out['leg_messages']} leg_control_data and "
+          f"{out['imu_messages']} microstrain messages, embodiment {out['embodiment']}")
+    print(f"reference: {out['reference']}")
+    if out["reference_kind"] is not None:
+        print(f"compared: {out['compared']} " + ("intervals" if out["reference_kind"] == "twin-status" else "updates"))
+        print(f"{'':4} {'mean':>9} {'rms':>9} {'p99 |err|':>10}   (m/s, estimate - reference, body frame)")
+        for k in ("vx", "vy"):
+            s = out[k]
+            print(f"{k:4} " + " ".join(f"{v:>9.4f}" if v is not None else f"{'-':>9}"
+                                        for v in (s["mean"], s["rms"], s["p99_abs"])))
+    own = out["eat_estimate"]
+    if own["compared"]:
+        state = "equal" if own["equal"] else "DIFFERS"
+        print(f"eat_estimate: {own['compared']} logged estimates, max |recomputed - logged| "
+              f"{own['max_abs_diff']:.3g} ({state}, float32)")
+        if not own["equal"]:
+            print("warning: the recomputation differs from the logged eat_estimate: a log from another version of "
+                  "the estimator, or messages the controller did not see", file=sys.stderr)
+    else:
+        print("eat_estimate: none in the log (run --log records it)")
+    print("contact share: " + " ".join(f"{v:.2f}" for v in out["contact_share"]) + " (FR FL HR HL)")
+    if "plot" in out:
+        print(f"plot: {out['plot']}")
+
+
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    app.command("replay")(replay)
+    from eat_deploy.cli_common import default_command_group
+
+    replay_app = typer.Typer(cls=default_command_group("summary"), add_completion=False,
+                             help="Read an LCM log (eat-deploy replay LOG --help); replay estimate LOG: the own "
+                             "velocity estimate.")
+    replay_app.command("summary", hidden=True)(replay)
+    replay_app.command("estimate")(estimate)
+    app.add_typer(replay_app, name="replay")

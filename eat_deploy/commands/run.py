@@ -90,7 +90,7 @@ def run(
         trained_shape_warning,
     )
     from eat_deploy.control.shutdown import emergency_damping, interrupt_to
-    from eat_deploy.control.state import COMMAND
+    from eat_deploy.control.state import COMMAND, OWN_ESTIMATE
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
     from eat_deploy.lcm_url import open_lcm
     from eat_deploy.realtime import refused_priority_line, set_realtime_priority
@@ -127,7 +127,8 @@ def run(
 
         live = start_live(foxglove_port, e, foxglove_host, name="eat-deploy run")
     lc, url = open_lcm(lcm_url)
-    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL)) if log else None
+    own = (COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL, OWN_ESTIMATE)  # recorded when sent, not again on loop-back
+    recorder = LcmRecorder(log, lc, own_channels=own) if log else None
     config = ControllerConfig(
         seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation,
         joint_offsets=offsets if offsets.any() else None, guarded=not no_guard, radius=radius,

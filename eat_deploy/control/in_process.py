@@ -33,7 +33,7 @@ def build_in_process(
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
     from eat_deploy.control.guard_link import RUN_COMMAND
     from eat_deploy.control.runners import InProcessLoop
-    from eat_deploy.control.state import COMMAND
+    from eat_deploy.control.state import COMMAND, OWN_ESTIMATE
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
     from sim_twin.server import TwinServer
     from sim_twin.terrain import Terrain
@@ -43,7 +43,9 @@ def build_in_process(
     if twin is None:
         twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
     server = TwinServer(twin, lc)
-    recorder = LcmRecorder(log, lc, own_channels=(COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL)) if log else None
+    # what this process sends is recorded when sent, not again when memq loops it back
+    own = (COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL, OWN_ESTIMATE)
+    recorder = LcmRecorder(log, lc, own_channels=own) if log else None
     config = ControllerConfig(
         **{"seconds": seconds, "auto_go": True, "inference_limit_s": None, **(config_overrides or {})}
     )

@@ -36,6 +36,9 @@ Json = Annotated[bool, typer.Option("--json", help="Print the result as one JSON
 LcmUrl = Annotated[str | None, typer.Option(
     "--lcm-url", help="LCM URL; default $LCM_DEFAULT_URL, else LCM's host-only default (udpm, ttl=0). "
     "The robot: udpm://239.255.76.67:7667?ttl=255")]
+AllowNetwork = Annotated[bool, typer.Option(
+    "--allow-network", help="Allow a udpm URL whose ttl is not 0 (the fake robot state then leaves this host, "
+    "where a robot's controller could take it for the robot).")]
 Log = Annotated[Path | None, typer.Option(
     "--log", help="Write every message in and out to this LCM log (lcm-logplayer compatible).")]
 EmbodimentText = Annotated[str | None, typer.Option(

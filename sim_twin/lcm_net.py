@@ -81,22 +81,26 @@ class LcmUrl:
         return f"{self.provider}://{self.network}" + (f"?{query}" if query else "")
 
 
-def network_refusal(url: str | None, allow_network: bool = False) -> str | None:
+def network_refusal(url: str | None, allow_network: bool = False,
+                    remedy: str = "or pass --allow-network") -> str | None:
     """None when ``url`` stays on this host (or ``allow_network``), else the one-line reason to refuse.
 
-    Refused: a udpm/mpudpm URL with ttl > 0, i.e. multicast that routers forward to the lab network.
-    A malformed URL or ttl is refused too (LCM would refuse it later, less clearly).
+    The one rule of every command that could put a fake robot on a network (the twin, a republished log,
+    the fault suite): a udpm/mpudpm URL is host-only when its ttl is absent (LCM's default, 0) or exactly
+    ``ttl=0``.  Anything else (``ttl=1``, ``ttl=-1``, which LCM turns into 255, ``ttl=256``, ``ttl= 0``)
+    needs ``allow_network``; ``remedy`` ends the refusal.  A malformed URL is refused too (LCM would
+    refuse it later, less clearly).
     """
     try:
         parsed = LcmUrl.parse(url)
-        ttl = parsed.ttl if parsed.provider in MULTICAST_PROVIDERS else 0
     except ValueError as exc:
         return f"bad LCM URL: {exc}"
-    if ttl <= 0 or allow_network:
+    raw = parsed.options.get("ttl", "0") if parsed.provider in MULTICAST_PROVIDERS else "0"
+    if raw == "0" or allow_network:
         return None
     return (
-        f"refusing {parsed}: ttl={ttl} sends the twin's robot state beyond this host, where a robot's "
-        "controller could take it for the robot; use ttl=0 (or scripts/netns-run), or pass --allow-network"
+        f"refusing {parsed}: ttl={raw} may send robot state that is not the robot's beyond this host, where a robot's "
+        f"controller could take it for the robot; use ttl=0 (host only; or scripts/netns-run), {remedy}"
     )
 
 

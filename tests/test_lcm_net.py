@@ -33,7 +33,18 @@ def test_no_url_is_what_lcm_would_use(monkeypatch):
 
 def test_a_bad_url_or_ttl_is_refused():
     assert network_refusal("239.255.76.67:7667").startswith("bad LCM URL")
-    assert "ttl must be an integer" in network_refusal("udpm://239.255.76.67:7667?ttl=lots")
+    assert "ttl=lots" in network_refusal("udpm://239.255.76.67:7667?ttl=lots")
+
+
+@pytest.mark.parametrize("ttl", ["-1", "256", " 0", "+0", "00", "0x0", ""])
+def test_only_ttl_0_or_no_ttl_stays_on_the_host(ttl):
+    # LCM turns ttl=-1 into 255; whatever is not exactly 0 is not host-only
+    url = f"udpm://239.255.76.67:7667?ttl={ttl}"
+    reason = network_refusal(url)
+    assert reason is not None and "--allow-network" in reason and "\n" not in reason, ttl
+    assert network_refusal(url, allow_network=True) is None
+    assert network_refusal("udpm://239.255.76.67:7667?ttl=0") is None
+    assert network_refusal("udpm://239.255.76.67:7667?recv_buf_size=2097152") is None  # no ttl: LCM's 0
 
 
 def test_url_parts():
@@ -93,3 +104,18 @@ def test_the_watch_sees_a_second_publisher_of_leg_control_data(netns_url):
         while listener.handle_timeout(10) > 0:
             pass
         assert len(got) == 10  # LCM's own subscriber still gets every message
+
+
+@pytest.mark.parametrize("words", [["twin"], ["replay", "missing.lcmlog", "--republish"]])
+@pytest.mark.parametrize("ttl", ["-1", "256", " 0"])
+def test_commands_that_publish_robot_state_refuse_a_ttl_that_is_not_0(monkeypatch, capsys, words, ttl):
+    import sys
+
+    from eat_deploy import cli
+    from eat_deploy.exit_codes import ExitCode
+
+    monkeypatch.setattr(sys, "argv", ["eat-deploy", *words, "--lcm-url", f"udpm://239.255.76.67:7667?ttl={ttl}"])
+    with pytest.raises(SystemExit) as exc:
+        cli.main()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == ExitCode.USAGE and len(lines) == 1 and "--allow-network" in lines[0], lines

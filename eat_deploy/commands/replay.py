@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from eat_deploy.cli_common import Json, LcmUrl
+from eat_deploy.cli_common import AllowNetwork, Json, LcmUrl
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.paths import check_text, check_writable
@@ -26,6 +26,7 @@ def replay(
     republish: Annotated[bool, typer.Option(help="Publish the log's messages on --lcm-url (as lcm-logplayer).")]
     = False,
     lcm_url: LcmUrl = None,
+    allow_network: AllowNetwork = False,
     speed: Annotated[float, typer.Option(help="Republish speed factor; <= 0: as fast as possible.")] = 1.0,
     channel: Annotated[str | None, typer.Option(help="Republish only channels fully matching this regex.")] = None,
     start: Annotated[float, typer.Option(help="Republish from this many seconds after the log's first event.")] = 0.0,
@@ -56,7 +57,11 @@ def replay(
 
     from rich.console import Console
 
+    from sim_twin.lcm_net import network_refusal
+
     console = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 160)
+    if republish and (problem := network_refusal(lcm_url, allow_network)):  # before the log is read
+        raise UserError(problem)
     try:
         code = _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop, loops, check_policy,
                        policy, tolerance, plot, export_mcap, export_csv, twin, twin_params, embodiment, base, segment)

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_RT_PRIORITY, DEFAULT_SEED, Json, LcmUrl, Log, Seed
+from eat_deploy.cli_common import DEFAULT_RT_PRIORITY, DEFAULT_SEED, AllowNetwork, Json, LcmUrl, Log, Seed
 from eat_deploy.errors import UserError
 from eat_deploy.live import DEFAULT_HOST, DEFAULT_PORT, FoxgloveFlag, FoxgloveHost, FoxglovePort
 from eat_deploy.paths import check_text, check_writable
@@ -51,9 +51,7 @@ def twin(
         "--robot-estimate/--cheater", help="state_estimator carries the robot's own estimate (sim_twin.estimator) "
         "or ground truth (cheater mode, the default until the policies are retrained on the estimate; "
         "docs/twin.md).")] = False,
-    allow_network: Annotated[bool, typer.Option(
-        "--allow-network", help="Allow a udpm URL with ttl > 0 (the twin's fake robot state then leaves this "
-        "host, where a robot's controller could take it for the robot).")] = False,
+    allow_network: AllowNetwork = False,
     foxglove: FoxgloveFlag = False,
     foxglove_port: FoxglovePort = DEFAULT_PORT,
     foxglove_host: FoxgloveHost = DEFAULT_HOST,

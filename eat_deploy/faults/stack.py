@@ -30,7 +30,7 @@ import lcm
 from eat_deploy.control.state import LEG_DATA
 from eat_deploy.realtime import set_realtime_priority
 from sim_twin import lcm_io
-from sim_twin.lcm_net import LcmUrl
+from sim_twin.lcm_net import LcmUrl, network_refusal
 
 CLI = [sys.executable, "-m", "eat_deploy.cli"]
 #: the shape of the twin and of ``run``'s embodiment in every trial
@@ -48,15 +48,11 @@ def host_only_refusal(url: str) -> str | None:
     reach a lab network where a robot listens; memq:// and file:// cannot carry separate processes."""
     try:
         parsed = LcmUrl.parse(url)
-        ttl = parsed.ttl
     except ValueError as exc:
         return f"bad LCM URL: {exc}"
     if parsed.provider != "udpm":
         return f"refusing {parsed}: the fault suite runs separate processes, which only udpm connects"
-    if ttl != 0:
-        return (f"refusing {parsed}: ttl={ttl} sends the twin's fake robot state and the injected faults beyond "
-                "this host; use ttl=0 inside scripts/netns-run")
-    return None
+    return network_refusal(url, remedy="run inside scripts/netns-run (the fault suite has no --allow-network)")
 
 
 def fifo_thread(priority: int) -> Callable[[], None] | None:

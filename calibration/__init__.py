@@ -41,3 +41,5 @@ def read_json(path: Path, what: str, error: type[ValueError]) -> object:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise error(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except RecursionError:
+        raise error(f"{path}: the {what} is nested too deeply") from None

@@ -18,6 +18,7 @@ from rich.markup import escape
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.extras import missing_extra_message, missing_optional
+from eat_deploy.streams import dropping_std_streams
 
 app = typer.Typer(
     name="eat-deploy",
@@ -87,6 +88,11 @@ def command_words(argv: list[str]) -> list[str]:
 
 def main() -> None:
     """Console-script entry point: user mistakes (and a missing extra) become one red line and an exit code."""
+    with dropping_std_streams():
+        _main()
+
+
+def _main() -> None:
     err = Console(stderr=True, highlight=False)
     try:
         app()

@@ -41,6 +41,8 @@ AllowNetwork = Annotated[bool, typer.Option(
     "where a robot's controller could take it for the robot).")]
 Log = Annotated[Path | None, typer.Option(
     "--log", help="Write every message in and out to this LCM log (lcm-logplayer compatible).")]
+Force = Annotated[bool, typer.Option(
+    "--force", help="Overwrite an existing --log file (never a symbolic link's target).")]
 EmbodimentText = Annotated[str | None, typer.Option(
     "--embodiment", help="T,F,H in metres (torso, front tibia, hind tibia).")]
 Command = Annotated[str | None, typer.Option(

@@ -52,5 +52,5 @@ MEANINGS: dict[ExitCode, str] = {
     ExitCode.NOTHING_TO_COMPARE: "replay --check-policy or --twin: the log holds nothing to compare",
     ExitCode.TAKEOVER: "guard: took over with a soft stop (the reason is in --json and eat_guard_status); run: "
                        "stopped because the guard took over",
-    ExitCode.INTERRUPTED: "Ctrl-C or SIGTERM (run and demo: after the soft stop and damping)",
+    ExitCode.INTERRUPTED: "Ctrl-C, SIGTERM or SIGHUP (run, demo and guard: after the soft stop and damping)",
 }

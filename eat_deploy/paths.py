@@ -12,6 +12,8 @@ training run never ends in an unwritable path; every text input is checked to be
 
 from __future__ import annotations
 
+import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -35,6 +37,55 @@ EXPERTS_RUNS = command_dir("experts")
 EXPERTS_REGISTRY = EXPERTS_RUNS / "registry"
 
 
+#: the largest text input a command reads (morphology records, joint offsets, twin parameters and policy
+#: configs are a few KiB): a bigger file is refused before it is read
+MAX_TEXT_BYTES = 16 * 2**20
+
+
+def _kind(mode: int) -> str:
+    """What a file that is neither a regular file nor a folder is, in words."""
+    for test, name in ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_input_file(path: Path, what: str) -> os.stat_result:
+    """``path`` is an existing regular file (a FIFO or a device would block or never end); else one line, exit 2."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise UserError(f"cannot read the {what} {path}: no such file") from None
+    except OSError as exc:
+        raise UserError(f"cannot read the {what} {path}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise UserError(f"cannot read the {what} {path}: it is a folder")
+    if not stat.S_ISREG(st.st_mode):
+        raise UserError(f"cannot read the {what} {path}: it is {_kind(st.st_mode)}, not a regular file")
+    return st
+
+
+def check_new_file(path: Path, what: str, force: bool = False) -> Path:
+    """An output that must not replace anything by accident (``--log``): a new file, or with ``force`` an
+    existing regular file (overwritten).  A symbolic link (its target would be written) and anything that
+    is not a regular file are refused, with or without ``force``; then :func:`check_writable`."""
+    path = Path(path)
+    if path.is_symlink():
+        raise UserError(f"refusing to write the {what} to {path}: it is a symbolic link (writing would replace "
+                        f"its target, {os.path.realpath(path)}); give a new path")
+    if path.exists():
+        mode = path.stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise UserError(f"cannot write the {what} to {path}: it is a folder")
+        if not stat.S_ISREG(mode):
+            raise UserError(f"cannot write the {what} to {path}: it is {_kind(mode)}, not a regular file")
+        if not force:
+            raise UserError(f"refusing to overwrite the {what} {path}: it exists; give a new path, or --force")
+    return check_writable(path, what)
+
+
 def check_writable(path: Path, what: str, folder: bool = False) -> Path:
     """``path`` (a file, or a folder with ``folder``) can be written; else one line, exit 2.
 
@@ -46,6 +97,8 @@ def check_writable(path: Path, what: str, folder: bool = False) -> Path:
     if full.exists() and full.is_dir() != folder:
         kind = "a folder" if full.is_dir() else "a file"
         raise UserError(f"cannot write the {what} to {path}: it is {kind}")
+    if full.exists() and not folder and not stat.S_ISREG(full.stat().st_mode):  # opening a FIFO would block
+        raise UserError(f"cannot write the {what} to {path}: it is {_kind(full.stat().st_mode)}, not a regular file")
     if not folder and full.exists():
         try:
             with open(full, "a"):
@@ -67,14 +120,20 @@ def check_writable(path: Path, what: str, folder: bool = False) -> Path:
 
 
 def read_text(path: Path, what: str) -> str:
-    """The UTF-8 text of the input file ``path``; else one line naming the file, exit 2."""
+    """The UTF-8 text of the input file ``path`` (a regular file of at most :data:`MAX_TEXT_BYTES`); else one
+    line naming the file, exit 2."""
     path = Path(path)
+    size = check_input_file(path, what).st_size
+    too_big = f"the {what} {path} is too big ({{:.0f}} MiB; at most {MAX_TEXT_BYTES / 2**20:.0f} MiB)"
+    if size > MAX_TEXT_BYTES:
+        raise UserError(too_big.format(size / 2**20))
     try:
-        data = path.read_bytes()
-    except IsADirectoryError:
-        raise UserError(f"cannot read the {what} {path}: it is a folder") from None
+        with open(path, "rb") as f:
+            data = f.read(MAX_TEXT_BYTES + 1)  # never more, even if the file grows meanwhile
     except OSError as exc:
         raise UserError(f"cannot read the {what} {path}: {exc.strerror or exc}") from None
+    if len(data) > MAX_TEXT_BYTES:
+        raise UserError(too_big.format(len(data) / 2**20))
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:

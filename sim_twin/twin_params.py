@@ -26,6 +26,8 @@ def load_twin_params(path: Path) -> dict:
         raw = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a readable twin parameter file ({exc})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not a twin parameter file (nested too deeply)") from None
     if not isinstance(raw, dict) or raw.get("version") != VERSION:
         raise ValueError(f"{path}: expected a twin parameter file with version {VERSION}")
     arrays = {}

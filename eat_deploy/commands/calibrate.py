@@ -19,6 +19,7 @@ from eat_deploy.cli_common import (
     DEFAULT_RT_PRIORITY,
     DEFAULT_SEED,
     EmbodimentText,
+    Force,
     Json,
     LcmUrl,
     Morphology,
@@ -27,7 +28,7 @@ from eat_deploy.cli_common import (
 )
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
-from eat_deploy.paths import check_text, check_writable
+from eat_deploy.paths import check_new_file, check_text, check_writable
 
 calibrate_app = typer.Typer(help="Calibration: morphology records, joint offsets, twin identification.",
                             no_args_is_help=True)
@@ -246,6 +247,7 @@ def twin(
 @calibrate_app.command("excite")
 def excite(
     log: Annotated[Path, typer.Option(help="LCM log to write.")],
+    force: Force = False,
     simulate: Annotated[bool, typer.Option(help="Run the excitation on the twin in-process (no LCM) instead of a "
                                            "robot.")] = False,
     twin_params: Annotated[Path | None, typer.Option(help="--simulate: twin parameter file.")] = None,
@@ -271,7 +273,7 @@ def excite(
     """
     from calibration.twin_id import excitation, simulate_log
 
-    check_writable(log, "LCM log")
+    check_new_file(log, "LCM log", force)
     check_text(twin_params, "twin parameter file")
     check_text(joint_offsets, "joint offsets file")
     if base not in ("fixed", "free"):

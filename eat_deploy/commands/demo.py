@@ -15,9 +15,9 @@ from typing import Annotated
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_SEED, Command, Json, Log, Morphology, Seed, parse_command
+from eat_deploy.cli_common import DEFAULT_SEED, Command, Force, Json, Log, Morphology, Seed, parse_command
 from eat_deploy.errors import UserError
-from eat_deploy.paths import check_writable
+from eat_deploy.paths import check_new_file
 
 
 def demo(
@@ -34,6 +34,7 @@ def demo(
         help="Run outside the policy's measured envelope (else its training range).")] = False,
     seed: Seed = DEFAULT_SEED,
     log: Log = None,
+    force: Force = False,
     json_out: Json = False,
     quiet: Annotated[bool, typer.Option(help="No live dashboard.")] = False,
     command: Command = None,
@@ -51,7 +52,7 @@ def demo(
         raise UserError("--seconds must be positive")
     fixed = parse_command(command)
     if log is not None:
-        check_writable(log, "LCM log")
+        check_new_file(log, "LCM log", force)
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one message, one line
     pol = resolve_policy(policy, allow_stand_fallback=True)
     check_command_fits(pol, fixed)

@@ -19,6 +19,7 @@ from eat_deploy.cli_common import (
     RECOMMENDED_RT_PRIORITY,
     Command,
     EmbodimentText,
+    Force,
     Json,
     LcmUrl,
     Log,
@@ -29,7 +30,7 @@ from eat_deploy.cli_common import (
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.live import DEFAULT_HOST, DEFAULT_PORT, FoxgloveFlag, FoxgloveHost, FoxglovePort
-from eat_deploy.paths import check_text, check_writable
+from eat_deploy.paths import check_new_file, check_text
 
 
 def run(
@@ -45,6 +46,7 @@ def run(
     json_out: Json = False,
     quiet: Annotated[bool, typer.Option(help="No live dashboard.")] = False,
     log: Log = None,
+    force: Force = False,
     allow_extrapolation: Annotated[bool, typer.Option(
         help="Run even if the embodiment is outside the policy's training range.")] = False,
     lockstep: Annotated[bool, typer.Option(
@@ -103,7 +105,7 @@ def run(
     if radius is not None and radius <= 0:
         raise UserError("--radius must be positive")
     if log is not None:
-        check_writable(log, "LCM log")
+        check_new_file(log, "LCM log", force)
     check_text(joint_offsets, "joint offsets file")
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one message, one line
     pol = resolve_policy(policy)

@@ -9,10 +9,10 @@ from typing import Annotated
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_RT_PRIORITY, DEFAULT_SEED, AllowNetwork, Json, LcmUrl, Log, Seed
+from eat_deploy.cli_common import DEFAULT_RT_PRIORITY, DEFAULT_SEED, AllowNetwork, Force, Json, LcmUrl, Log, Seed
 from eat_deploy.errors import UserError
 from eat_deploy.live import DEFAULT_HOST, DEFAULT_PORT, FoxgloveFlag, FoxgloveHost, FoxglovePort
-from eat_deploy.paths import check_text, check_writable
+from eat_deploy.paths import check_new_file, check_text
 
 
 def twin(
@@ -38,6 +38,7 @@ def twin(
     dt: Annotated[float | None, typer.Option(help="Physics step (s) (default 0.00025).")] = None,
     params: Annotated[Path | None, typer.Option(help="Twin parameter file from `eat-deploy calibrate twin`.")] = None,
     log: Log = None,
+    force: Force = False,
     viewer: Annotated[bool, typer.Option(help="Open the MuJoCo viewer (needs a display).")] = False,
     quiet: Annotated[bool, typer.Option(help="No status line.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="At exit, print one JSON object: simulated time, "
@@ -71,7 +72,7 @@ def twin(
     if problem:
         raise UserError(problem)
     if log is not None:
-        check_writable(log, "LCM log")
+        check_new_file(log, "LCM log", force)
     check_text(params, "twin parameter file")
     e = parse_embodiment(embodiment) if embodiment is not None else default_embodiment()
     quiet = quiet or json_out

@@ -29,6 +29,7 @@ through the guard on stale state, where the guard answers the silence.
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,6 +46,7 @@ from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
+from eat_deploy.control.shutdown import interrupted_by
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, StateStore
 from eat_deploy.control.steering import STALE_S as STICKS_STALE_S
@@ -160,6 +162,7 @@ class Controller(Endings):
         self._displacement_final: float | None = None
         self._last_tick_wall: float | None = None
         self._interrupts = 0
+        self._interrupt_reason = interrupted_by()
         self.obs_spec = self._read_obs_spec()
         #: the command a command-conditioned policy sees: the gamepad's sticks, else the fixed command
         self.steering = Steering() if self.config.steer and self.obs_spec.takes_command else None
@@ -241,9 +244,11 @@ class Controller(Endings):
         """The operator's go (Enter key); honoured in the ready phase."""
         self._go = True
 
-    def interrupt(self) -> None:
-        """Ctrl-C: safe to call from a signal handler; acted on at the next step or wake-up (the soft stop;
-        a second one during it damps at once)."""
+    def interrupt(self, signum: int = signal.SIGINT) -> None:
+        """Ctrl-C (or SIGTERM, SIGHUP: ``signum``): safe to call from a signal handler; acted on at the next step
+        or wake-up (the soft stop; a second one during it damps at once)."""
+        if not self._interrupts:
+            self._interrupt_reason = interrupted_by(signum)
         self._interrupts += 1
 
     @property
@@ -270,7 +275,7 @@ class Controller(Endings):
             self.stats.period_ms.append((wall - self._last_tick_wall) * 1e3)
         self._last_tick_wall = wall
         if self._interrupts and self.mode not in (Mode.DAMPING, Mode.STOPPED):
-            self._stop(ExitCode.INTERRUPTED, "interrupted (Ctrl-C)", now)
+            self._stop(ExitCode.INTERRUPTED, self._interrupt_reason, now)
             return
         if self.mode == Mode.STOPPED:
             return
@@ -490,7 +495,7 @@ class Controller(Endings):
         """Between steps: trip on stale state at once (returns True when it tripped)."""
         now = self.clock() if now is None else now
         if self._interrupts and self.mode not in (Mode.DAMPING, Mode.STOPPED):
-            self._stop(ExitCode.INTERRUPTED, "interrupted (Ctrl-C)", now)
+            self._stop(ExitCode.INTERRUPTED, self._interrupt_reason, now)
             return True
         if not self.active:
             return False

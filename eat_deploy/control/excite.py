@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import bisect
 import enum
+import signal
 import time
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from eat_deploy.control.controller import ControllerConfig
 from eat_deploy.control.modes import EVENT_EXIT
 from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
+from eat_deploy.control.shutdown import interrupted_by
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
 from eat_deploy.control.state import COMMAND, LEG_DATA, StateStore
 from eat_deploy.exit_codes import ExitCode
@@ -88,6 +90,7 @@ class Excitation:
         self.move_s = 0.0
         self.stop: SoftStop | None = None
         self._interrupts = 0
+        self._interrupt_reason = interrupted_by()
         self._handled_interrupts = 0
         self._t0: float | None = None
         self._q0 = robot.DEFAULT_POSE.copy()
@@ -98,8 +101,11 @@ class Excitation:
         self._damping_since: float | None = None
 
     # --- requests ---------------------------------------------------------------------------------
-    def interrupt(self) -> None:
-        """Ctrl-C / SIGTERM (safe in a signal handler): the soft stop at the next step; a second one damps."""
+    def interrupt(self, signum: int = signal.SIGINT) -> None:
+        """Ctrl-C / SIGTERM / SIGHUP (safe in a signal handler): the soft stop at the next step; a second one
+        damps."""
+        if not self._interrupts:
+            self._interrupt_reason = interrupted_by(signum)
         self._interrupts += 1
 
     @property
@@ -138,7 +144,7 @@ class Excitation:
         if self.phase == Phase.DONE:
             return
         if self._interrupts and self.phase != Phase.STOPPING:
-            return self._end(ExitCode.INTERRUPTED, "interrupted (Ctrl-C or SIGTERM)", now)
+            return self._end(ExitCode.INTERRUPTED, self._interrupt_reason, now)
         if self.phase == Phase.STOPPING:
             return self._step_stopping(now)
         fresh = safety.check_staleness(now, self.state.state_received_at(), RUN.stale_timeout)

@@ -11,12 +11,26 @@ import signal
 import time
 from contextlib import contextmanager
 
+#: what each stopping signal is, in the words of a stop reason
+SIGNAL_WORDS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "hang-up, SIGHUP"}
+
+
+def interrupted_by(signum: int = signal.SIGINT) -> str:
+    """The stop reason of a run ended by ``signum``: 'interrupted (Ctrl-C)', 'interrupted (hang-up, SIGHUP)'."""
+    words = SIGNAL_WORDS.get(signum)
+    if words is None:
+        try:
+            words = signal.Signals(signum).name
+        except ValueError:
+            words = f"signal {signum}"
+    return f"interrupted ({words})"
+
 
 @contextmanager
 def interrupt_to(ctrl):
-    """Ctrl-C / SIGTERM / SIGHUP (the terminal closed) -> ``ctrl.interrupt()`` while inside; the previous handlers
-    come back after."""
-    handler = lambda signum, frame: ctrl.interrupt()  # noqa: E731
+    """Ctrl-C / SIGTERM / SIGHUP (the terminal closed) -> ``ctrl.interrupt(signum)`` while inside; the previous
+    handlers come back after."""
+    handler = lambda signum, frame: ctrl.interrupt(signum)  # noqa: E731
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         yield

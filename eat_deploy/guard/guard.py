@@ -21,6 +21,7 @@ Modes (``eat_guard_status_t``):
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from calibration.joints import apply_offsets, command_offsets
 from eat_deploy.control import safety
 from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
+from eat_deploy.control.shutdown import interrupted_by
 from eat_deploy.control.soft_stop import SoftStop
 from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, StateStore
 from eat_deploy.exit_codes import ExitCode
@@ -138,6 +140,7 @@ class Guard:
         self._ending: Reason | None = None
         self._end_at: float | None = None
         self._interrupts = 0
+        self._interrupt_reason = interrupted_by()
         self._publish_status(self.t_start)
 
     # --- outside requests -----------------------------------------------------------------------------
@@ -145,8 +148,11 @@ class Guard:
     def done(self) -> bool:
         return self.mode == Mode.STOPPED
 
-    def interrupt(self) -> None:
-        """Ctrl-C / SIGTERM (safe in a signal handler): acted on at the next tick; a second one damps at once."""
+    def interrupt(self, signum: int = signal.SIGINT) -> None:
+        """Ctrl-C / SIGTERM / SIGHUP (safe in a signal handler): acted on at the next tick; a second one damps at
+        once."""
+        if not self._interrupts:
+            self._interrupt_reason = interrupted_by(signum)
         self._interrupts += 1
 
     @property
@@ -167,7 +173,8 @@ class Guard:
             else:
                 self._finish(reason.exit_code, f"ended before anything was sent ({reason.label})")
         elif self.mode == Mode.FORWARDING:
-            self._take_over(reason, "the guard is ending" if reason == Reason.END else "interrupted", now, now)
+            self._take_over(reason, "the guard is ending" if reason == Reason.END else self._interrupt_reason,
+                            now, now)
         elif self.mode == Mode.WAITING:
             self._set_mode(Mode.DAMPING, now)
         if self._end_at is None and self.mode == Mode.DAMPING:

@@ -212,11 +212,13 @@ def write_log(path: str | Path, events, start_eventnum: int = 0) -> None:
 
 
 def scan_user_log(path: str | Path):
-    """:func:`scan_log` for a path the user gave: a missing file or a non-log is a UserError."""
+    """:func:`scan_log` for a path the user gave: a missing file, a FIFO or device, or a non-log is a UserError."""
     from eat_deploy.errors import UserError
+    from eat_deploy.paths import check_input_file
 
     if not Path(path).exists():
         raise UserError(f"no such log: {path}")
+    check_input_file(Path(path), "LCM log")
     try:
         return scan_log(path)
     except NotALogError as exc:

@@ -14,6 +14,7 @@ from eat_deploy.exit_codes import ExitCode
 from eat_deploy.paths import MAX_TEXT_BYTES, check_new_file
 
 CLI = [sys.executable, "-m", "eat_deploy.cli"]
+RUN = ["run", "--no-guard", "--lcm-url", "memq://"]
 
 
 def _cli(monkeypatch, capsys, *args: str) -> tuple[int, list[str]]:
@@ -68,15 +69,14 @@ def test_a_fifo_is_refused_up_front(tmp_path, args):
 def test_a_deeply_nested_morphology_is_one_line(monkeypatch, capsys, tmp_path):
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
-    _one_line(*_cli(monkeypatch, capsys, "run", "--no-guard", "--lcm-url", "memq://", "--morphology", str(deep)), "nested too deeply")
+    _one_line(*_cli(monkeypatch, capsys, *RUN, "--morphology", str(deep)), "nested too deeply")
 
 
 def test_a_huge_morphology_is_refused_before_it_is_read(monkeypatch, capsys, tmp_path):
     big = tmp_path / "big.json"
     with open(big, "wb") as f:
         f.truncate(300 * 2**20)  # sparse: 300 MB on paper
-    _one_line(*_cli(monkeypatch, capsys, "run", "--no-guard", "--lcm-url", "memq://", "--morphology", str(big)), "too big",
-              f"{MAX_TEXT_BYTES // 2**20} MiB")
+    _one_line(*_cli(monkeypatch, capsys, *RUN, "--morphology", str(big)), "too big", f"{MAX_TEXT_BYTES // 2**20} MiB")
 
 
 def test_guard_json_into_a_full_device_keeps_its_exit_code(tmp_path):

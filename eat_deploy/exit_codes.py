@@ -25,6 +25,7 @@ class ExitCode(enum.IntEnum):
     POLICY_DIFFERS = 9
     NOTHING_TO_COMPARE = 10
     TAKEOVER = 11
+    LOG_FAILED = 12
     INTERRUPTED = 130
 
     @property
@@ -52,5 +53,7 @@ MEANINGS: dict[ExitCode, str] = {
     ExitCode.NOTHING_TO_COMPARE: "replay --check-policy or --twin: the log holds nothing to compare",
     ExitCode.TAKEOVER: "guard: took over with a soft stop (the reason is in --json and eat_guard_status); run: "
                        "stopped because the guard took over",
+    ExitCode.LOG_FAILED: "run: writing --log failed (a full disk): the log stopped and the robot kept walking, or "
+                         "soft-stopped with --log-required",
     ExitCode.INTERRUPTED: "Ctrl-C, SIGTERM or SIGHUP (run, demo and guard: after the soft stop and damping)",
 }

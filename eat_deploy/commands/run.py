@@ -47,6 +47,9 @@ def run(
     quiet: Annotated[bool, typer.Option(help="No live dashboard.")] = False,
     log: Log = None,
     force: Force = False,
+    log_required: Annotated[bool, typer.Option(
+        "--log-required", help="Soft-stop the robot (exit 12) when --log cannot be written (a full disk); without "
+        "it, run warns and keeps walking, and exits 12 at the end.")] = False,
     allow_extrapolation: Annotated[bool, typer.Option(
         help="Run even if the embodiment is outside the policy's training range.")] = False,
     lockstep: Annotated[bool, typer.Option(
@@ -76,11 +79,13 @@ def run(
     A refused --rt-priority stops with exit 2 before anything is sent (docs/robot.md#real-time-priority).
     """
     from rich.console import Console
+    from rich.markup import escape
 
     from calibration.joints import OffsetError, describe, load_offsets
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
     from eat_deploy.control.dashboard import Dashboard
     from eat_deploy.control.guard_link import RUN_COMMAND
+    from eat_deploy.control.log_failure import log_outcome, watch_log
     from eat_deploy.control.report import print_summary
     from eat_deploy.control.runners import run_lockstep, run_realtime
     from eat_deploy.control.setup import (
@@ -104,6 +109,8 @@ def run(
                         "(with the gamepad, the sticks steer)")
     if radius is not None and radius <= 0:
         raise UserError("--radius must be positive")
+    if log_required and log is None:
+        raise UserError("--log-required needs --log")
     if log is not None:
         check_new_file(log, "LCM log", force)
     check_text(joint_offsets, "joint offsets file")
@@ -139,6 +146,8 @@ def run(
     # the senders of leg_control_data, from the udpm packets (not in lock step: the twin waits for commands)
     watch = None if lockstep else PublisherWatch.open(url)
     ctrl = Controller(lc, pol, e, config, clock=clock, recorder=recorder, log=lambda m: console.print(m), watch=watch)
+    if recorder is not None:
+        watch_log(ctrl, recorder, log_required, lambda m: console.print(f"[yellow]{escape(m)}[/]"))
     if live is not None:
         from eat_deploy.live.scene import INCOMING
 
@@ -178,7 +187,7 @@ def run(
             recorder.close()
         if live is not None:
             live.close()
-    summary = ctrl.summary()
+    summary = log_outcome(ctrl.summary(), recorder)
     if log:
         summary["log"] = str(log)
     if json_out:

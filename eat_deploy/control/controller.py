@@ -163,6 +163,7 @@ class Controller(Endings):
         self._last_tick_wall: float | None = None
         self._interrupts = 0
         self._interrupt_reason = interrupted_by()
+        self._requested_stop: tuple[ExitCode, str] | None = None
         self.obs_spec = self._read_obs_spec()
         #: the command a command-conditioned policy sees: the gamepad's sticks, else the fixed command
         self.steering = Steering() if self.config.steer and self.obs_spec.takes_command else None
@@ -255,6 +256,11 @@ class Controller(Endings):
     def interrupted(self) -> bool:
         return self._interrupts > 0
 
+    def request_stop(self, code: ExitCode, reason: str) -> None:
+        """Stop with the soft stop at the next step, ending with ``code`` and ``reason`` (from a callback)."""
+        if self._requested_stop is None:
+            self._requested_stop = (code, reason)
+
     def elapsed(self, now: float) -> float:
         return 0.0 if self._t0 is None else now - self._t0
 
@@ -276,6 +282,9 @@ class Controller(Endings):
         self._last_tick_wall = wall
         if self._interrupts and self.mode not in (Mode.DAMPING, Mode.STOPPED):
             self._stop(ExitCode.INTERRUPTED, self._interrupt_reason, now)
+            return
+        if self._requested_stop is not None and self.mode not in (Mode.DAMPING, Mode.STOPPED):
+            self._stop(*self._requested_stop, now)
             return
         if self.mode == Mode.STOPPED:
             return

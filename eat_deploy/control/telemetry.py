@@ -39,6 +39,9 @@ class LcmRecorder:
         self._lock = threading.Lock()
         self._own = set(own_channels)
         self.events = 0
+        #: the write error that stopped the log (None while it works), and who hears of it (called once)
+        self.error: OSError | None = None
+        self.on_error: Callable[[OSError], None] | None = None
         self._lc = lc
         self._sub = lc.subscribe(".*", self._on_any) if lc is not None else None
 
@@ -51,8 +54,22 @@ class LcmRecorder:
         with self._lock:
             if self._log is None:
                 return
-            self._log.write_event(utime if utime is not None else now_us(), channel, data)
+            try:
+                self._log.write_event(utime if utime is not None else now_us(), channel, data)
+            except OSError as exc:  # a full disk stops the log, never the caller (the control loop)
+                return self._fail(exc)
             self.events += 1
+
+    def _fail(self, exc: OSError) -> None:
+        log, self._log = self._log, None
+        try:
+            log.close()
+        except OSError:
+            pass
+        if self.error is None:
+            self.error = exc
+            if self.on_error is not None:
+                self.on_error(exc)
 
     def close(self) -> None:
         if self._sub is not None and self._lc is not None:
@@ -60,7 +77,10 @@ class LcmRecorder:
             self._sub = None
         with self._lock:
             if self._log is not None:
-                self._log.close()
+                try:
+                    self._log.close()
+                except OSError as exc:  # the last buffered events did not fit
+                    self._fail(exc)
                 self._log = None
 
 

@@ -29,6 +29,7 @@ from typing import ClassVar
 import numpy as np
 
 from sim_twin import robot
+from sim_twin.text import shown
 
 #: THE field order of an embodiment: the policy's e vector, datasets, checkpoints, configs.
 FIELDS = ("torso", "front_tibia", "hind_tibia")
@@ -138,7 +139,7 @@ class Embodiment:
         outside = PHYSICAL.outside(self, tol=0.0)
         if outside:
             name, value, lo, hi = outside[0]
-            raise EmbodimentError(f"{name} = {value:.3f} m is outside the physical range [{lo:.2f}, {hi:.2f}] m")
+            raise EmbodimentError(f"{name} = {shown(value)} m is outside the physical range [{lo:.2f}, {hi:.2f}] m")
         clearance = leg_clearance(self)
         if clearance < MIN_LEG_CLEARANCE:
             raise EmbodimentError(

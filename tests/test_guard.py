@@ -571,3 +571,28 @@ def test_the_realtime_loop_answers_silence_after_50_ms():
     assert s["forwarded"] == 30 and s["reasons"] == ["silence"], s
     assert 50.0 <= s["takeover_latency_ms"] <= 60.0, s
     assert s["exit_code"] == ExitCode.TAKEOVER and s["mode"] == "stopped"
+
+
+def test_the_first_status_of_a_takeover_carries_its_reason(walker):
+    bench = Bench(policy=walker)
+    bench.forwarding()
+    bench.run(0.6)
+    n = len(bench.status)
+    bench.sender.active = False  # run dies: silence
+    bench.run(0.3)
+    taken = [m for m in bench.status[n:] if m.mode != Mode.FORWARDING]
+    assert taken and taken[0].mode == Mode.SOFT_STOP and taken[0].reason == Reason.SILENCE, [
+        (m.mode, m.reason) for m in taken]
+
+
+def test_a_sighup_is_reported_as_a_hang_up_not_ctrl_c(walker):
+    import signal
+
+    bench = Bench(policy=walker)
+    bench.forwarding()
+    bench.run(0.6)
+    bench.guard.interrupt(signal.SIGHUP)  # what the signal handler calls on a hang-up
+    bench.run(2.0)
+    t = bench.guard.takeover
+    assert t.reason == Reason.INTERRUPTED and "SIGHUP" in t.detail and "Ctrl-C" not in t.detail, t
+    assert bench.guard.mode in (Mode.DAMPING, Mode.STOPPED)

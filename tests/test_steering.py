@@ -86,3 +86,22 @@ def test_a_fixed_command_is_refused_for_a_policy_that_takes_none():
     check_command_fits(load_policy("ppo-single"), None)  # no --command: fine
     with pytest.raises(UserError, match="takes no velocity command"):
         check_command_fits(load_policy("ppo-single"), (0.0, 0.0, 0.5))
+
+
+def test_a_command_just_outside_the_range_shows_the_value_given():
+    import pytest
+
+    from eat_deploy.control.steering import check_command
+
+    with pytest.raises(ValueError, match=r"yaw -1\.0000001 is outside"):
+        check_command([0.5, 0.0, -1.0000001])
+
+
+def test_a_huge_embodiment_value_is_shown_short():
+    import pytest
+
+    from sim_twin.embodiment import Embodiment, EmbodimentError
+
+    with pytest.raises(EmbodimentError) as exc:
+        Embodiment.parse("1e308,0.2,0.2")
+    assert "1e+308" in str(exc.value) and len(str(exc.value)) < 100, str(exc.value)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_twin.policy_io import COMMAND_RANGES
+from sim_twin.text import shown
 
 #: DesiredStateCommand's ``deadbandRegion``: stick readings within this of centre are zero
 DEAD_ZONE = 0.075
@@ -65,7 +66,7 @@ def check_command(values) -> tuple[float, float, float]:
         raise ValueError("expected three finite numbers vx,vy,yaw (m/s, m/s, rad/s)")
     for v, (lo, hi), name in zip(values, COMMAND_RANGES, ("vx", "vy", "yaw"), strict=True):
         if not lo <= v <= hi:
-            raise ValueError(f"{name} {v:g} is outside the policies' training range [{lo:g}, {hi:g}]")
+            raise ValueError(f"{name} {shown(v)} is outside the policies' training range [{lo:g}, {hi:g}]")
     return tuple(float(v) for v in values)
 
 

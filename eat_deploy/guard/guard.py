@@ -388,11 +388,11 @@ class Guard:
             self.stop = SoftStop(q, now, damp_reason=detail)
         else:
             self.stop = SoftStop.begin(q, est.rpy if est is not None else None, now, holding=holding)
-        was = self.mode
+        # the takeover first: the status that announces the soft stop already carries its reason
+        self.takeover = Takeover(reason, detail, self.mode, now - self.t_start, 0.0, self.stop.damped_at_once)
         self._set_mode(Mode.SOFT_STOP, now)
         self._publish_held(now)
-        latency = (self.clock() - fault_at) * 1e3
-        self.takeover = Takeover(reason, detail, was, now - self.t_start, latency, self.stop.damped_at_once)
+        self.takeover.latency_ms = (self.clock() - fault_at) * 1e3
         self.stop_reason = f"took over: {reason.label}: {detail}"
         how = f"damping at once ({self.stop.damp_reason})" if self.stop.damped_at_once else "soft stop"
         self.log(f"GUARD: {reason.label}: {detail} -> {how}")

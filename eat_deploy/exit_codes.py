@@ -26,6 +26,7 @@ class ExitCode(enum.IntEnum):
     NOTHING_TO_COMPARE = 10
     TAKEOVER = 11
     STALE_IMU = 12
+    LOG_FAILED = 13
     INTERRUPTED = 130
 
     @property
@@ -55,5 +56,7 @@ MEANINGS: dict[ExitCode, str] = {
                        "stopped because the guard took over",
     ExitCode.STALE_IMU: "run and demo: the IMU stream (microstrain) went stale (older than 50 ms) during the run: the "
                         "own velocity estimate has no IMU",
-    ExitCode.INTERRUPTED: "Ctrl-C or SIGTERM (run and demo: after the soft stop and damping)",
+    ExitCode.LOG_FAILED: "run: writing --log failed (a full disk): the log stopped and the robot kept walking, or "
+                         "soft-stopped with --log-required",
+    ExitCode.INTERRUPTED: "Ctrl-C, SIGTERM or SIGHUP (run, demo and guard: after the soft stop and damping)",
 }

@@ -353,6 +353,7 @@ class LeggedEnv:
         #: reference path, NativePD's affine ctrl (kp q_des term, gains in the actuators) with native_pd
         self.ctrl_log: list | None = None
         self._init_estimator()
+        self._v_end = np.zeros((n, 3))  # the base velocity at the end of the last physics step (the IMU's reference)
         self.reset()
 
     # --- models -------------------------------------------------------------------------
@@ -424,6 +425,7 @@ class LeggedEnv:
         for v in self.episode_sums.values():
             v[ids] = 0.0
         self._reset_estimator(ids)
+        self._v_end[ids] = qvel[:, :3]
 
     def _draw_episode(self, ids: np.ndarray) -> None:
         """This episode's latency, motor strength, gains and sensor biases (sim_twin.randomization)."""
@@ -538,8 +540,12 @@ class LeggedEnv:
         self.imu_noise = SensorNoise()
 
     def _reset_estimator(self, ids: np.ndarray) -> None:
-        """A reset env's estimator starts afresh, as the robot's at start-up (zero velocity until its next update)."""
-        if self.estimator is not None:
+        """A reset env's estimator starts afresh, as the robot's at start-up (zero velocity until its next update);
+        the own estimate starts at the velocity the reset throws the robot in with (the robot starts at rest,
+        where its estimate is right)."""
+        if self._own:
+            self.estimator.reset(ids, self.qvel[ids, :3])
+        elif self.estimator is not None:
             self.estimator.reset(ids)
 
     def _imu_reading(self, v_before: np.ndarray, qpos: np.ndarray | None = None,
@@ -634,6 +640,7 @@ class LeggedEnv:
             self.batch.step()
             self._estimator_substep(v_before, target)
         self.torques = tau
+        self._v_end = self.qvel[:, :3].copy()
 
     def _physics_native(self, q_des: np.ndarray) -> None:
         """The law in MuJoCo's actuators (:class:`NativePD`, kd implicit), one rollout of ``decimation`` substeps.
@@ -655,7 +662,7 @@ class LeggedEnv:
         if self.estimator is None:
             self.batch.rollout(cfg.decimation, control=seq, record=())
         elif self._own:  # an observer only: one rollout, then the estimator over the recorded substeps
-            v_before = self.qvel[:, :3].copy()
+            v_before = self._v_end  # before this step's push: the IMU feels a shove as the acceleration it is
             rec = self.batch.rollout(cfg.decimation, control=seq, record=("qpos", "qvel"))
             targets = [q_des if self.latency_depth == 1 else self._substep_targets(k) for k in range(cfg.decimation)]
             self._own_substeps(v_before, np.stack(targets), rec["qpos"].swapaxes(0, 1), rec["qvel"].swapaxes(0, 1))
@@ -666,6 +673,7 @@ class LeggedEnv:
                 self.batch.step()
                 self._estimator_substep(v_before)
         self.torques = self._force.copy()
+        self._v_end = self.qvel[:, :3].copy()
 
     def foot_contacts(self, s: dict) -> np.ndarray:
         return s["feet"][:, :, 2] < robot.FOOT_RADIUS + self.cfg.contact_margin

@@ -22,8 +22,12 @@ Per update (``dt``: the robot's 2 ms leg-data period in ``run``, the physics ste
    trusted feet's odometry (noise ``foot_sensor_noise_velocity`` per foot, divided by its trust): the
    velocity rows of the robot's filter (``KFParams``, Cheetah-Software's values) with data-dependent
    trust, so the variance is per robot.  A foot whose odometry is more than ``gate`` (plus three standard
-   deviations) from the prediction is slipping and is not used this tick; when every loaded foot is
-   gated out (a shove the IMU did not see) the variance is inflated each tick until they are accepted.
+   deviations) from the prediction is slipping and is not used this tick.  While every foot is gated out the
+   accelerometer carries the estimate and the variance grows by the process noise, so the gate widens by
+   itself.  A shove is a force, which the accelerometer sees: the twin's ``push`` and the training env's
+   pushes are applied so that their IMU sees them too.  Held feet all gated out for longer than ``escape_s``
+   means the estimate is off, not that they slip: the variance then grows by ``inflate`` per update until
+   one fits.
 5. **Position**: x, y integrate the velocity; z is the trunk's height above the trusted feet's centres
    (the robot's convention).
 
@@ -45,6 +49,7 @@ from sim_twin.estimator import CONTROLLER_DT, GRAVITY, KFParams, _skew, quat_to_
 from sim_twin.kinematics import leg_trig
 
 _P0 = 1.0  # initial velocity variance [(m/s)^2]: the first trusted feet set the estimate
+_P_KNOWN = 0.01  # the variance of a start at a given velocity
 
 
 @dataclass(frozen=True)
@@ -54,7 +59,10 @@ class OwnParams:
     kf: KFParams = KFParams()
     contact: ContactParams = ContactParams()
     gate: float = 0.1  # a foot's odometry this far (plus 3 sigma) from the prediction is slipping [m/s]
-    inflate: float = 1.5  # variance growth per update while every loaded foot is gated out
+    #: every held foot gated out for longer than this is a locked-out estimate, not a slip [s] ...
+    escape_s: float = 0.2
+    #: ... and then the variance grows by this factor per update until a foot fits the gate
+    inflate: float = 1.2
     foot_radius: float = robot.FOOT_RADIUS
 
 
@@ -119,15 +127,19 @@ class OwnEstimator:
         self.rot = np.tile(np.eye(3), (batch, 1, 1))
         self.omega_body = np.zeros((batch, 3))
         self.weights = np.zeros((batch, 4))  # trust x slip gate: each foot's share of the last correction
+        self._lost_s = np.zeros(batch)  # how long every held foot has been gated out [s]
 
-    def reset(self, ids: np.ndarray | None = None) -> None:
-        """Back to the start-up state (zero velocity, the next IMU reading's yaw zeroed again)."""
+    def reset(self, ids: np.ndarray | None = None, v_world: np.ndarray | None = None) -> None:
+        """Back to the start-up state: zero velocity, or ``v_world`` (a training reset that throws the robot in
+        moving: the robot's own start is at rest, where the estimate is right at once; the landing's odometry
+        must not decide it), the next IMU reading's yaw zeroed again."""
         sel = slice(None) if ids is None else ids
         self.contact.reset(ids)
         self._fresh[sel] = True
         self._any_fresh = True
-        self.v_world[sel] = 0.0
-        self.variance[sel] = _P0
+        self.v_world[sel] = 0.0 if v_world is None else v_world
+        self.variance[sel] = _P0 if v_world is None else _P_KNOWN
+        self._lost_s[sel] = 0.0
         self.position[sel] = 0.0
         self.v_body[sel] = 0.0
         self.weights[sel] = 0.0
@@ -208,8 +220,10 @@ class OwnEstimator:
         limit = prm.gate + 3.0 * np.sqrt(var)
         w = trust * ((err * err).sum(axis=2) < limit * limit)
         total = w.sum(axis=1, keepdims=True)
-        lost = (total == 0.0) & (trust.sum(axis=1, keepdims=True) > 0.0)  # loaded feet, all slipping: inflate
-        var = var * (1.0 + (prm.inflate - 1.0) * lost)
+        lost = (total[:, 0] == 0.0) & (trust >= 1.0).any(axis=1)  # feet that hold the ground, every one gated out
+        self._lost_s = np.where(lost, self._lost_s + self.dt, 0.0)
+        if (self._lost_s > prm.escape_s).any():  # locked out (the estimate is off): widen the gate until one fits
+            var = np.where((self._lost_s > prm.escape_s)[:, None], var * prm.inflate, var)
         info = total / self._r
         gain = var * info / (1.0 + var * info)
         mean = (w[:, None, :] @ odo)[:, 0] / np.maximum(total, 1e-12)

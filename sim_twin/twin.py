@@ -42,6 +42,8 @@ FALL_TILT = 1.0
 TWIN_DT = 0.00025
 #: the robot's controller / SPI tick [s]: commands are taken and the torque window refreshed
 CONTROL_TICK = 0.002
+#: how long a shove (:meth:`Twin.push`) pushes [s]
+PUSH_S = 0.05
 #: what ``state_estimator`` carries unless told otherwise: what the robot publishes (docs/twin.md); ``run``
 #: observes its own velocity estimate, not this one
 DEFAULT_ESTIMATOR = "robot"
@@ -179,6 +181,8 @@ class Twin:
         self._imu_adr = self.model.sensor("imu_quat").adr[0]
         self._imu_late_adr = self.model.sensor("imu_quat_late").adr[0]
         self._control_every = max(1, round(CONTROL_TICK / self.dt))
+        self._trunk_body = self.model.body("trunk").id
+        self._mass = float(mujoco.mj_getTotalmass(self.model))
         self._pd = NativePD(self.model, self.actuator)
 
     def set_embodiment(self, e: Embodiment) -> None:
@@ -201,6 +205,8 @@ class Twin:
         self.command = JointCommand()
         self._apply(self.command)
         self._pending.clear()
+        self._push_force: np.ndarray | None = None
+        self._push_left = 0.0
         self.physics_steps = 0
         # the hardware's orientation estimator zeroes the first yaw reading; the position
         # estimate starts at the start point
@@ -251,8 +257,11 @@ class Twin:
         self._pd.set_command(c.q_des, c.qd_des, c.kp, c.kd, c.tau_ff, enabled=c.enabled)
 
     def push(self, dv_world: np.ndarray) -> None:
-        """Add a velocity to the base (a shove), world frame [m/s]."""
-        self.data.qvel[:3] += np.asarray(dv_world, dtype=np.float64)
+        """A shove, world frame [m/s]: for :data:`PUSH_S` the force on the trunk that adds ``dv_world`` to the velocity
+        of the whole robot (its total mass), as a hand does.  A velocity set directly would be invisible to the IMU,
+        whose accelerometer feels a real shove."""
+        self._push_force = self._mass * np.asarray(dv_world, dtype=np.float64) / PUSH_S
+        self._push_left = PUSH_S
 
     # --- physics ---------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:
@@ -272,6 +281,12 @@ class Twin:
                     self._apply(due)
                 self._pd.update(d)
             k = min(n, every - self.physics_steps % every)
+            if self._push_left > 0.0:
+                d.xfrc_applied[self._trunk_body, :3] = self._push_force
+                self._push_left -= k * self.dt
+            elif self._push_force is not None:
+                d.xfrc_applied[self._trunk_body, :3] = 0.0
+                self._push_force = None
             mujoco.mj_step(self.model, d, nstep=k)
             self.physics_steps += k
             n -= k

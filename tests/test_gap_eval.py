@@ -118,14 +118,14 @@ def test_the_twin_reports_the_robots_estimate_not_truth():
     twin = twin_of("")
     assert twin.estimator == "robot"
     twin.push(np.array([1.0, 0.0, 0.0]))
-    twin.step(8)
+    twin.step(240)  # the shove's 50 ms and 10 more
     truth = twin.data.qvel[0]
     s = twin.state()
     assert np.allclose(s.v_world, twin._estimate["v_world"])
     assert abs(s.v_world[0] - truth) > 0.05
     cheat = twin_of("").with_params(estimator="cheater")
     cheat.push(np.array([1.0, 0.0, 0.0]))
-    cheat.step(8)
+    cheat.step(240)
     assert cheat.state().v_world[0] == pytest.approx(cheat.data.qvel[0], abs=1e-9)
 
 

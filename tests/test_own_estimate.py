@@ -1,5 +1,5 @@
 """The own velocity estimate end to end: contact and velocity on a walking twin, replay's recomputation, the
-bench and replay CLIs (issue 22), and the contact detector's normal force against the full Jacobian."""
+bench and replay CLIs, and the contact detector's normal force against the full Jacobian."""
 
 from __future__ import annotations
 

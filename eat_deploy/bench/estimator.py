@@ -6,23 +6,25 @@ default, ``ControllerConfig.velocity="own"``), the twin with the Cheetah-Softwar
 (:class:`sim_twin.twin.SensorNoise`, seeded) as in ``eval --suite gap``.  Every 2 ms, when the twin
 publishes ``leg_control_data``, the ground truth of that instant is taken (the trunk's body-frame velocity;
 each foot's MuJoCo contact with the ground, and the non-slipping truth: in contact *and* the contact
-point's world speed below :data:`SLIP_SPEED`); the controller's :class:`~sim_twin.own_estimator.StreamEstimate`
+point's horizontal speed below :data:`SLIP_SPEED`: a loaded foot sinks into and rebounds from MuJoCo's soft
+contact, moving vertically at a median 0.26 m/s in the trot of ``expert-v2-trial`` without sliding along the
+ground); the controller's :class:`~sim_twin.own_estimator.StreamEstimate`
 update for that message is paired with it.  Figures cover the policy phase after its first
 :data:`SETTLE_S`:
 
 * ``vx``/``vy``: mean, RMS and p99 |error| of the body-frame velocity (estimate - truth) [m/s];
 * ``trusted_agreement``: the share of foot-ticks where "the update used this foot" (``accepted``) equals the
-  non-slipping truth (the target's figure); ``trusted_agreement_xy``: the same with the contact point's
-  horizontal speed only (a foot pressing in or bouncing on the soft contact moves vertically, not along the
-  ground: what the velocity rows use); ``contact_agreement``: the detector's ``contact`` against MuJoCo's raw
-  contacts; ``held_share``/``accepted_share``: the share of foot-ticks held (truth) and used (estimator);
+  non-slipping truth (the target's figure); ``trusted_agreement_3d``: the same with the contact point's
+  speed in 3-D (the vertical sinking counted as slip); ``contact_agreement``: the detector's ``contact``
+  against MuJoCo's raw contacts; ``held_share``/``accepted_share``: the share of foot-ticks held (truth) and
+  used (estimator);
 * ``cost_p50_us``/``cost_p99_us``: the wall time of each :meth:`OwnEstimator.update` (one robot) in the run
   (the target's figure); ``update_cost_standalone``: the update alone in a tight loop (:func:`standalone_cost`).
 
 Rows (:data:`ROWS`): standing (the ``stand`` policy), walking (the bundled ``eat``; ``expert-v2-trial``
 at 0.3, 0.5 and 1.0 m/s), turning, pushed (lateral shoves), and each perturbation of the gap suite
 (:data:`eat_deploy.learning.gap.GAP_SUITE`, built by :class:`~eat_deploy.learning.gap.Perturbation`) on the
-bundled ``eat``; each checked against the targets of issue 22 (:func:`targets`).
+bundled ``eat``; each checked against its targets (:func:`targets`, docs/twin.md).
 """
 
 from __future__ import annotations
@@ -47,10 +49,10 @@ PUSH_EVERY_S = 2.0
 PUSH_FIRST_S = 1.0
 #: the gap suite's perturbations the bench leaves out: ``estimator=robot`` is the twin's default already
 #: (the policy observes the own estimate either way)
-GAP_LEFT_OUT = ("estimator=robot",)
+GAP_LEFT_OUT = ("velocity=robot",)  # the own estimate is not what the policy observes there
 NOMINAL_ROW = "walk-eat"
 
-# issue 22's targets
+# the targets (docs/twin.md, "The own estimate")
 WALK_MEAN_VX = 0.05
 WALK_RMS_VX = 0.15
 WALK_RMS_VY = 0.10
@@ -227,10 +229,10 @@ def _figures(p: _Probe, phase: dict) -> dict:
         "vy_mean": r(err[:, 1].mean()), "vy_rms": r(np.sqrt((err[:, 1] ** 2).mean())),
         "vy_p99_abs": r(np.percentile(np.abs(err[:, 1]), 99)),
         "true_vx_mean": r(v_true[:, 0].mean()),
-        "trusted_agreement": r((acc == held).mean()),
-        "trusted_agreement_xy": r((acc == held_xy).mean()),
+        "trusted_agreement": r((acc == held_xy).mean()),
+        "trusted_agreement_3d": r((acc == held).mean()),
         "contact_agreement": r((con == raw).mean()),
-        "held_share": r(held.mean()), "accepted_share": r(acc.mean()),
+        "held_share": r(held_xy.mean()), "accepted_share": r(acc.mean()),
         "cost_p50_us": round(float(np.percentile(cost, 50)), 2) if len(cost) else None,
         "cost_p99_us": round(float(np.percentile(cost, 99)), 2) if len(cost) else None,
     }
@@ -259,7 +261,7 @@ def standalone_cost(updates: int = 5000, warmup: int = 500) -> dict:
 
 
 def targets(row: dict, nominal: dict | None) -> dict:
-    """The issue's targets that apply to ``row``: {name: (limit, value, met)}."""
+    """The targets that apply to ``row``: {name: (limit, value, met)}."""
     t: dict = {}
 
     def check(name: str, value, limit: float, above: bool = False) -> None:

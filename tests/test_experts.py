@@ -6,7 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from eat_deploy.cli import app
 from eat_deploy.errors import UserError
 from eat_deploy.learning.experts import gate, grid, registry, settings
 from eat_deploy.policy.base import PolicyError, load_policy
@@ -134,29 +136,60 @@ def test_committed_experts_load():
         assert {"distance_m", "fall_rate", "duty", "heading_drift_deg", "pass"} <= set(r["gate"])
 
 
-def test_train_grid_on_local_ray(tmp_path):
-    """The --ray path: jobs run as Ray tasks on a local single-CPU instance started here."""
-    ray = pytest.importorskip("ray")
+#: two tiny Ray jobs (the root, then its child), in a driver of their own that the test can kill
+_RAY_DRIVER = """
+import sys
+from pathlib import Path
+from eat_deploy.learning.experts import grid
+from sim_twin.embodiment import PAPER_STOCK, Embodiment
+out = Path(sys.argv[2])
+grid.train_grid([PAPER_STOCK, Embodiment(0.3, 0.25, 0.2)], out / "experts", out / "runs", workers=1,
+                ray_address=sys.argv[1], resume=len(sys.argv) > 3,
+                job_overrides={"root_max_steps": 768, "child_max_steps": 3072,
+                               "ppo": {"num_envs": 32, "num_steps_per_env": 24}, "gate_episodes": 1,
+                               "gate_seconds": 0.5, "child_screen_every": 1})
+"""
+
+
+def test_train_grid_on_local_ray_survives_a_killed_driver(tmp_path):
+    """The --ray path on a local 2-CPU Ray runtime started here: a driver trains the root and starts its child as
+    Ray tasks, is killed (SIGKILL) while the child trains, and a new driver resumes: the finished root is kept,
+    the child goes on from its checkpoint, and both experts load."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import ray
+
+    ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+    address = ctx.address_info["address"]
+    runs = tmp_path / "runs"
     try:
-        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
-    except Exception as exc:  # pragma: no cover - depends on the machine
-        pytest.skip(f"ray cannot start here: {exc}")
-    try:
-        shapes = [PAPER_STOCK, Embodiment(0.3, 0.25, 0.2)]
-        man = grid.train_grid(shapes, tmp_path / "experts", tmp_path / "runs", workers=1, ray_address="auto",
-                            job_overrides={"root_max_steps": 6144, "child_max_steps": 6144,
-                                           "ppo": {"num_envs": 64, "num_steps_per_env": 24},
-                                           "gate_episodes": 2, "gate_seconds": 2.0},
-                            single_dir=None)
+        driver = subprocess.Popen([sys.executable, "-c", _RAY_DRIVER, address, str(tmp_path)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        child_ckpt = runs / "t0300_f0250_h0200" / "ckpt.pt"
+        end = time.monotonic() + 240
+        while not child_ckpt.exists() and driver.poll() is None and time.monotonic() < end:
+            time.sleep(0.2)
+        assert child_ckpt.exists(), driver.stderr.read().decode()[-2000:] if driver.poll() is not None else "timeout"
+        driver.send_signal(signal.SIGKILL)
+        driver.wait(30)
+        before = json.loads((tmp_path / "experts" / "manifest.json").read_text())
+        assert [r["name"] for r in before["experts"]] == ["t0300_f0200_h0200"]  # the root, and only it, finished
+        resumed = subprocess.run([sys.executable, "-c", _RAY_DRIVER, address, str(tmp_path), "resume"],
+                                 capture_output=True, text=True, timeout=300)
+        assert resumed.returncode == 0, resumed.stderr[-2000:]
     finally:
         ray.shutdown()
-    names = {r["name"] for r in man["experts"]}
-    assert names == {registry.shape_name(s.to_list()) for s in shapes}
-    child = [r for r in man["experts"] if r["shape"] == [0.3, 0.25, 0.2]][0]
-    assert child["parent"] and "t0300_f0200_h0200" in child["parent"]
+    man = json.loads((tmp_path / "experts" / "manifest.json").read_text())
+    assert [r["name"] for r in man["experts"]] == ["t0300_f0200_h0200", "t0300_f0250_h0200"]
+    assert man["experts"][0] == before["experts"][0]  # the root was not trained again
+    log = (runs / "t0300_f0250_h0200" / "train.log").read_text()
+    assert "resumed t0300_f0250_h0200 at" in log  # the child continued from its checkpoint
+    assert man["experts"][1]["parent"].endswith("t0300_f0200_h0200_seed0")
     for r in man["experts"]:
         load_policy(tmp_path / "experts" / r["checkpoint"])
-    assert json.loads((tmp_path / "experts" / "manifest.json").read_text())["experts"]
 
 
 def test_train_grid_on_a_local_process_pool(tmp_path):
@@ -173,6 +206,11 @@ def test_train_grid_on_a_local_process_pool(tmp_path):
     assert child["parent"].endswith("t0300_f0200_h0200_seed0") and child["steps"] == 768
     assert json.loads((tmp_path / "experts" / "manifest.json").read_text()) == json.loads(json.dumps(man))
     assert json.loads((tmp_path / "runs" / "status.json").read_text())["finished"] == 2
+    res = CliRunner().invoke(app, ["experts", "status", "--runs", str(tmp_path / "runs"), "--json"])
+    assert res.exit_code == 0, res.output
+    st = json.loads(res.stdout)
+    assert (st["finished"], st["left"], st["running"]) == (2, 0, [])
+    assert [d["name"] for d in st["done"]] == ["t0300_f0200_h0200", "t0300_f0250_h0200"] and st["eta_s"] is not None
     assert seen[0]["note"] == "root race" and seen[-1]["note"] == "done"
     root_cfg = json.loads((tmp_path / "single" / "config.json").read_text())
     assert root_cfg["embodiment"] == [0.3, 0.2, 0.2] and root_cfg["training"]["ppo"]["num_envs"] == 32

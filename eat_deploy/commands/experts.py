@@ -124,6 +124,33 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
               f"registry {res['registry']}, checkpoints and logs {res['runs']}"
               + (f", stock expert {res['single_out']}" if res["single_out"] else ""))
 
+    @experts_app.command("status")
+    def status(
+        runs: Path = typer.Option(EXPERTS_RUNS, help="the campaign's checkpoints and logs (experts train --runs)"),
+        workers: int = typer.Option(2, help="the campaign's --workers (for the ETA)"),
+        as_json: Json = False,
+    ) -> None:
+        """Where a training campaign stands: done, running (steps, rate), left, and an ETA; read-only."""
+        from eat_deploy.learning.experts.progress import campaign
+
+        try:
+            res = campaign(runs, workers)
+        except FileNotFoundError:
+            raise UserError(f"no campaign in {runs}: no status.json (eat-deploy experts train starts one)") from None
+        except (ValueError, KeyError) as exc:
+            raise UserError(f"{runs / 'status.json'} is not a campaign status: {exc}") from None
+        if as_json:
+            print(json.dumps(res))
+            return
+        eta = "unknown until a warm-started expert finishes" if res["eta_s"] is None else \
+            f"{res['eta_s'] / 60:.0f} min at {workers} workers (mean {res['mean_expert_wall_s']:.0f} s an expert)"
+        print(f"{res['finished']}/{res['total']} finished ({res['passed']} pass"
+              + (f", failed: {', '.join(res['failed'])}" if res["failed"] else "") + f"), {res['left']} left; "
+              f"status {res['updated']} ({res['note'] or '-'}); ETA {eta}")
+        for r in res["running"]:
+            rate = f"{r['steps_per_s']:.0f} steps/s" if r["steps_per_s"] else "no iteration logged yet"
+            print(f"  running {r['name']}: {r['steps'] or 0:,} steps, {rate}, log written {r['log_age_s']} s ago")
+
     @experts_app.command("check")
     def check(
         experts: Path = typer.Option(EXPERTS_DIR, help="expert registry folder"),

@@ -314,6 +314,12 @@ def test_bench_env_takes_threads():
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
     assert res["nthread"] == 1 and res["num_envs"] == 2 and res["steps_per_s"] > 0
+    # the campaign's task by default, its own estimate timed against ground truth in the same run
+    assert (res["task"], res["estimator"]) == ("v3", "own") and res["truth_steps_per_s"] > 0
+    assert 0 < res["estimator_ratio"] and 0 < res["ratio"]
+    r = CliRunner().invoke(app, ["bench", "env", "--num-envs", "2", "--steps", "3", "--threads", "1", "--task", "v1",
+                                 "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["task"] == "v1", r.output
 
 
 

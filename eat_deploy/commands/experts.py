@@ -205,10 +205,15 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         num_envs: int = typer.Option(256),
         steps: int = typer.Option(200),
         threads: Threads = DEFAULT_THREADS,
+        task: str = typer.Option("v3", help="the task whose env is timed: v3 (the campaign's: native PD, the own "
+                                 "velocity estimate, transfer randomisation; also timed on ground truth), v2 or v1 "
+                                 "(the bundled experts')"),
         as_json: Json = False,
     ) -> None:
         """Policy steps/s of the training env (random actions) against raw mj_step on the same physics."""
         from eat_deploy.learning.bench_env import bench_env_numbers
 
-        res = bench_env_numbers(num_envs, steps, threads)
+        if task not in TASK_MAX_STEPS:
+            raise UserError(f"--task {task}: known tasks are {', '.join(TASK_MAX_STEPS)}")
+        res = bench_env_numbers(num_envs, steps, threads, task=task)
         print(json.dumps(res) if as_json else json.dumps(res, indent=2))

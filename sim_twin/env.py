@@ -180,10 +180,12 @@ class EnvConfig:
     def v3(cls, **overrides) -> EnvConfig:
         """Task v3: task v2 observing what ``run`` gives a policy on the robot (layout v1+command, the base velocity
         from the own estimate, computed every physics step), a critic that also reads the true velocity, the
-        contacts, the friction and the payload, and a swing-apex target (0.4 x tibia at weight 6) for a median
-        apex of 5 cm; ``overrides`` replace any field."""
+        contacts, the friction and the payload, a swing-apex target (0.4 x tibia at weight 6) for a median apex of
+        5 cm, and v2's stand terms at the strengths expert-v2-trial stood still with (drift -2, joint speed -0.005:
+        at -8 the positive-only clip flattens the reward of a robot creeping at 0.2 m/s to zero, and the policy
+        never learns to stop); ``overrides`` replace any field."""
         v3 = dict(obs_layout="v1+command", estimator="own", clearance_ratio=0.4, privileged=PRIVILEGED,
-                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 6.0})
+                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 6.0, "stand_drift": -2.0, "stand_still": -0.005})
         return cls.v2(**{**v3, **overrides})
 
     @property

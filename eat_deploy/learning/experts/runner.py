@@ -44,6 +44,12 @@ from eat_deploy.learning.experts.settings import (
 )
 from eat_deploy.learning.experts.vec_env import make_vec_env
 
+#: a root started from an exported actor (``init_policy``): its action std, and how many PPO iterations the fresh
+#: critic trains alone first (at std 1 beside an untrained critic, expert-v2-trial's stand drift rose from 0.01
+#: to 0.3 m/s within 0.3 M steps)
+INIT_POLICY_STD = 0.35
+CRITIC_WARMUP_ITERS = 20
+
 
 class TensorDictLike(dict):
     """Minimal mapping for MLPModel.get_latent in inference (avoids TensorDict overhead per call)."""
@@ -97,6 +103,7 @@ class _Job:
                                      device="cpu")
         self.alg = self.runner.alg
         self.steps, self.wall_prev, self.it = 0, 0.0, 0
+        self.critic_warmup = 0  # PPO iterations that train the critic alone (a warm start from an exported actor)
         self.gate_episodes = int(job.get("gate_episodes", gates.GATE_EPISODES))
         self.gate_seconds = float(job.get("gate_seconds", gates.GATE_SECONDS))
 
@@ -134,7 +141,10 @@ class _Job:
             for m, (w, b) in zip(mine, theirs, strict=True):
                 m.weight.copy_(torch.from_numpy(np.asarray(w, dtype=np.float32)))
                 m.bias.copy_(torch.from_numpy(np.asarray(b, dtype=np.float32)))
-        self.say(f"warm start {self.name}'s actor from {policy}")
+            self.alg.actor.distribution.std_param.fill_(float(self.job.get("init_std", INIT_POLICY_STD)))
+        self.critic_warmup = int(self.job.get("critic_warmup_iters", CRITIC_WARMUP_ITERS))
+        self.say(f"warm start {self.name}'s actor from {policy} (action std {INIT_POLICY_STD}, the critic alone "
+                 f"for {self.critic_warmup} iterations)")
 
     def wall(self) -> float:
         return self.wall_prev + time.time() - self.t0
@@ -156,8 +166,12 @@ class _Job:
                               decimation=self.cfg.decimation)[0]
 
     def iterate(self) -> None:
-        """One PPO iteration by the runner, and its statistics line every LOG_EVERY iterations."""
+        """One PPO iteration by the runner, and its statistics line every LOG_EVERY iterations; during a critic
+        warm-up (a fresh critic beside a trained actor) the actor is held, so random advantages cannot undo it."""
         self.venv.episode_lengths.clear()
+        held = self.it < self.critic_warmup
+        for p in self.alg.actor.parameters():
+            p.requires_grad_(not held)
         self.runner.learn(1)
         self.it += 1
         self.steps += self.settings["num_steps_per_env"] * self.venv.num_envs

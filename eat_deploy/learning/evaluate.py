@@ -102,6 +102,7 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
     ``embodiment_input``: ``clamp`` or ``raw`` for every e-conditioned policy instead of what its
     checkpoint says (the clamping ablation).
     """
+    from eat_deploy.control.policy_step import ObsSpec
     from eat_deploy.errors import UserError
     from eat_deploy.policy.base import load_policy
     from sim_twin.embodiment import parse_grid
@@ -151,7 +152,8 @@ def evaluate(policies: list[str], grid: str = "paper80", *, trials: int = 3, age
             res["policies"][label] = summarize(runs, shapes, agents)
             res["policies"][label].update(spec=policies[[lb for lb, _ in loaded].index(label)],
                                           kind=pol.config.get("kind"), wall_s=round(wall, 1),
-                                          embodiment_input=embodiment_input_of(pol))
+                                          embodiment_input=embodiment_input_of(pol),
+                                          velocity=ObsSpec.of(pol).velocity_source)
             if log:
                 p = res["policies"][label]
                 log(f"{label}: {p['mean']:.2f} ± {p['std']:.2f}, {p['cells_above_10']}/{len(shapes)} cells > 10, "

@@ -102,6 +102,8 @@ REWARD_SCALES_V2 = {
     # under the zero command: squared joint speeds [(rad/s)^2], and the base's horizontal speed [m/s]
     "stand_still": -0.01,
     "stand_drift": -8.0,
+    # under the zero command: the share of the four feet on the ground (task v3: stand on four feet)
+    "stand_feet": 0.0,
 }
 #: stock base-height target of the appendix run [m]; other shapes shift it by their stand height
 STOCK_BASE_HEIGHT = 0.29
@@ -183,9 +185,12 @@ class EnvConfig:
         contacts, the friction and the payload, a swing-apex target (0.4 x tibia at weight 6) for a median apex of
         5 cm, and v2's stand terms at the strengths expert-v2-trial stood still with (drift -2, joint speed -0.005:
         at -8 the positive-only clip flattens the reward of a robot creeping at 0.2 m/s to zero, and the policy
-        never learns to stop); ``overrides`` replace any field."""
+        never learns to stop), plus a reward for the share of feet on the ground under the zero command (stand on
+        four feet: trotting in place cost more in joint speed than it lost in tracking); ``overrides`` replace any
+        field."""
         v3 = dict(obs_layout="v1+command", estimator="own", clearance_ratio=0.4, privileged=PRIVILEGED,
-                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 6.0, "stand_drift": -2.0, "stand_still": -0.005})
+                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 6.0, "stand_drift": -2.0, "stand_still": -0.005,
+                                 "stand_feet": 1.0})
         return cls.v2(**{**v3, **overrides})
 
     @property
@@ -770,6 +775,7 @@ class LeggedEnv:
         still = ~moving
         terms["stand_still"] = np.sum(s["qd"] ** 2, axis=1) * still
         terms["stand_drift"] = np.linalg.norm(v[:, :2], axis=1) * still
+        terms["stand_feet"] = contact.mean(axis=1) * still  # the share of feet on the ground
         return terms
 
     def foot_velocities(self, s: dict) -> np.ndarray:

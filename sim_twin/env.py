@@ -182,14 +182,16 @@ class EnvConfig:
     def v3(cls, **overrides) -> EnvConfig:
         """Task v3: task v2 observing what ``run`` gives a policy on the robot (layout v1+command, the base velocity
         from the own estimate, computed every physics step), a critic that also reads the true velocity, the
-        contacts, the friction and the payload, a swing-apex target (0.4 x tibia at weight 6) for a median apex of
-        5 cm, and v2's stand terms at the strengths expert-v2-trial stood still with (drift -2, joint speed -0.005:
+        contacts, the friction and the payload, a higher swing-apex target (0.45 x tibia) at a lower weight (3: at 6
+        the touchdown reward was twice the tracking reward, and the policy outran every command by 0.2-0.3 m/s), a
+        tighter tracking (sigma 0.15), and v2's stand terms at the strengths expert-v2-trial stood still with (drift -2, joint speed -0.005:
         at -8 the positive-only clip flattens the reward of a robot creeping at 0.2 m/s to zero, and the policy
         never learns to stop), plus a reward for the share of feet on the ground under the zero command (stand on
         four feet: trotting in place cost more in joint speed than it lost in tracking); ``overrides`` replace any
         field."""
-        v3 = dict(obs_layout="v1+command", estimator="own", clearance_ratio=0.4, privileged=PRIVILEGED,
-                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 6.0, "stand_drift": -2.0, "stand_still": -0.005,
+        v3 = dict(obs_layout="v1+command", estimator="own", clearance_ratio=0.45, tracking_sigma=0.15,
+                  privileged=PRIVILEGED,
+                  reward_scales={**REWARD_SCALES_V2, "feet_clearance": 3.0, "stand_drift": -2.0, "stand_still": -0.005,
                                  "stand_feet": 1.0})
         return cls.v2(**{**v3, **overrides})
 

@@ -27,6 +27,7 @@ class ExitCode(enum.IntEnum):
     TAKEOVER = 11
     STALE_IMU = 12
     LOG_FAILED = 13
+    SECOND_GAMEPAD = 14
     INTERRUPTED = 130
 
     @property
@@ -40,8 +41,8 @@ MEANINGS: dict[ExitCode, str] = {
     ExitCode.USAGE: "usage error or unusable input: a bad option, an unreadable input file, an output that "
                     "cannot be written, a missing extra; nothing was sent or written",
     ExitCode.REFUSED: "run and demo refused to start the policy: no fresh state, robot tilted, embodiment outside "
-                      "the policy's range, another command sender, a second state publisher, no guard (or one "
-                      "that took over), failed warm-up or unusable joint offsets",
+                      "the policy's range, another command sender, a second state publisher or gamepad, no guard "
+                      "(or one that took over), failed warm-up or unusable joint offsets",
     ExitCode.STALE: "run and demo: the robot's state went stale (older than 50 ms) during the run, or the "
                     "guard's status (older than 0.5 s)",
     ExitCode.TILT: "run and demo: the robot left its envelope during the run: the trunk tilted (roll or pitch of "
@@ -58,5 +59,7 @@ MEANINGS: dict[ExitCode, str] = {
                         "own velocity estimate has no IMU",
     ExitCode.LOG_FAILED: "run: writing --log failed (a full disk): the log stopped and the robot kept walking, or "
                          "soft-stopped with --log-required",
+    ExitCode.SECOND_GAMEPAD: "run: a second gamepad (two publishers of gamepad_lcmt on interface) appeared during the "
+                             "run: the soft stop (before the start: refused, 3)",
     ExitCode.INTERRUPTED: "Ctrl-C, SIGTERM or SIGHUP (run, demo and guard: after the soft stop and damping)",
 }

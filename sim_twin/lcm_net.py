@@ -37,6 +37,12 @@ DEFAULT_GROUP, DEFAULT_PORT = "239.255.76.67", 7667
 #: providers whose ttl option lets packets leave the host
 MULTICAST_PROVIDERS = ("udpm", "mpudpm")
 
+#: who the publishers of a watched channel are, in the refusal
+WHO_PUBLISHES = {
+    "leg_control_data": "the robot and a twin (or two twins)",
+    "interface": "two gamepads (two Cheetah GUIs, or a GUI and a script)",
+}
+
 SHORT_MAGIC = 0x4C433032  # "LC02"
 FRAGMENT_MAGIC = 0x4C433033  # "LC03"
 _SHORT = struct.Struct(">II")
@@ -208,10 +214,8 @@ class PublisherWatch:
         if len(senders) < 2:
             return None
         names = ", ".join(f"{a}:{p}" for a, p in senders)
-        return (
-            f"{len(senders)} publishers of {channel} ({names}): the robot and a twin (or two twins) share this "
-            "LCM network; stop all but one"
-        )
+        who = WHO_PUBLISHES.get(channel, "two senders")
+        return f"{len(senders)} publishers of {channel} ({names}): {who} share this LCM network; stop all but one"
 
     def close(self) -> None:
         self._sock.close()
@@ -228,6 +232,7 @@ __all__ = [
     "LcmUrl",
     "PublisherWatch",
     "SenderTracker",
+    "WHO_PUBLISHES",
     "network_refusal",
     "parse_packet",
 ]

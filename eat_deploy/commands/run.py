@@ -97,7 +97,7 @@ def run(
         trained_shape_warning,
     )
     from eat_deploy.control.shutdown import emergency_damping, interrupt_to
-    from eat_deploy.control.state import COMMAND, OWN_ESTIMATE
+    from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, OWN_ESTIMATE
     from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
     from eat_deploy.lcm_url import open_lcm
     from eat_deploy.realtime import refused_priority_line, set_realtime_priority
@@ -146,8 +146,8 @@ def run(
     if lockstep:
         config.inference_limit_s = None  # simulated time waits for the policy
     clock = LockstepClock(config.period) if lockstep else time.monotonic
-    # the senders of leg_control_data, from the udpm packets (not in lock step: the twin waits for commands)
-    watch = None if lockstep else PublisherWatch.open(url)
+    # the senders of the state and the gamepad, from the udpm packets (not in lock step: the twin waits for commands)
+    watch = None if lockstep else PublisherWatch.open(url, channels=(LEG_DATA, GAMEPAD))
     ctrl = Controller(lc, pol, e, config, clock=clock, recorder=recorder, log=lambda m: console.print(m), watch=watch)
     if recorder is not None:
         watch_log(ctrl, recorder, log_required, lambda m: console.print(f"[yellow]{escape(m)}[/]"))

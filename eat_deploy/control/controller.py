@@ -7,7 +7,8 @@ The sequence (one :class:`Controller`, driven one step at a time by a runner,
    velocity estimate, ``microstrain``) arrive
    and, through the guard (``ControllerConfig.guarded``), an ``eat_guard_status`` in mode *waiting*;
    none within ``wait_timeout`` -> refuse (exit 3).  A tilted robot is refused too (exit 3), and so
-   are two publishers of the state (a :class:`sim_twin.lcm_net.PublisherWatch`, udpm only).
+   are two publishers of the state or of the gamepad (a :class:`sim_twin.lcm_net.PublisherWatch`, udpm only);
+   a second gamepad under way is the soft stop (exit 14).
 2. **standing up**: a minimum-jerk interpolation from the measured pose to the default
    stand pose (``sim_twin.robot.DEFAULT_POSE``) at the stand gains, taking at least
    ``stand_min_s`` and at most ``stand_rate`` rad/s on average per joint.
@@ -145,7 +146,8 @@ class Controller(Endings):
         #: the guard's side (None: --no-guard); its spi_debug_cmd messages are expected, not a second sender
         self.guard = GuardLink(lc, clock) if self.config.guarded else None
         self.guard_commands = 0
-        #: a ``sim_twin.lcm_net.PublisherWatch`` on the state channel while waiting (None: memq, file, lock step)
+        #: a ``sim_twin.lcm_net.PublisherWatch`` on the state and gamepad channels (None: memq, file, lock step):
+        #: two of either refuse the start, two gamepads under way stop the run
         self.watch = watch
         self.soft_stop: SoftStop | None = None
         self._damping_since: float | None = None
@@ -236,6 +238,13 @@ class Controller(Endings):
         if self._cmd_sub is not None:
             self.lc.unsubscribe(self._cmd_sub)
             self._cmd_sub = None
+
+    def _second_publisher(self, *channels: str) -> str | None:
+        """The one-line reason when a channel has two publishers (the watch's packets), else None (no watch)."""
+        if self.watch is None:
+            return None
+        self.watch.poll()
+        return next((why for c in channels if (why := self.watch.second_publisher(c)) is not None), None)
 
     def _close_watch(self) -> None:
         if self.watch is not None:
@@ -331,6 +340,9 @@ class Controller(Endings):
         speed = safety.check_joint_velocity(self.state.leg.qd)
         if not speed.ok:
             return self.trip(speed, now)
+        if (why := self._second_publisher(GAMEPAD)) is not None:  # the sticks and buttons of two operators
+            self.log(f"SAFETY: {why} -> stop")
+            return self._stop(ExitCode.SECOND_GAMEPAD, why, now)
         pad_go, pad_stop = self._gamepad_edges()
         if pad_stop:
             self.events.append(
@@ -375,10 +387,8 @@ class Controller(Endings):
                 "nothing was sent",
             )
             return
-        if self.watch is not None:
-            self.watch.poll()
-            if (why := self.watch.second_publisher(LEG_DATA)) is not None:
-                return self.refuse(f"refusing to start: {why}")
+        if (why := self._second_publisher(LEG_DATA, GAMEPAD)) is not None:
+            return self.refuse(f"refusing to start: {why}")
         late = self.elapsed(now) > self.config.wait_timeout
         if not fresh.ok:
             if late:
@@ -413,7 +423,6 @@ class Controller(Endings):
         if not tilt.ok:
             self.refuse(f"refusing to start: {tilt.detail}", now)
             return
-        self._close_watch()
         q0 = np.clip(self.state.leg.q, safety.JOINT_LOWER, safety.JOINT_UPPER)
         self._stand_q0 = q0
         self._q_des = q0.copy()

@@ -36,13 +36,15 @@ POLICY_MODE = 3
 
 
 class GamepadStream:
-    """Neutral sticks, no buttons, on ``interface`` at :data:`GAMEPAD_HZ`, from a thread, until stopped."""
+    """Neutral sticks, no buttons (or ``message``), on ``interface`` at :data:`GAMEPAD_HZ`, from a thread, until
+    stopped."""
 
-    def __init__(self, url: str, hz: float = GAMEPAD_HZ, priority: int = 0) -> None:
+    def __init__(self, url: str, hz: float = GAMEPAD_HZ, priority: int = 0,
+                 message: gamepad_lcmt | None = None) -> None:
         self._lc = lcm.LCM(url)
         self._priority = priority
         self._period = 1.0 / hz
-        self._data = gamepad_lcmt().encode()
+        self._data = (message or gamepad_lcmt()).encode()
         self._lock = threading.Lock()
         self._stopped = False
         self.sent = 0

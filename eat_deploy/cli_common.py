@@ -10,12 +10,16 @@ drops them (``tests/test_cli_conventions.py`` renders every ``--help``).
 
 from __future__ import annotations
 
+import contextlib
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from eat_deploy.errors import UserError
+from eat_deploy.exit_codes import ExitCode
 
 #: worker threads for physics and torch: the 2 cores of the reference machine
 DEFAULT_THREADS = 2
@@ -104,3 +108,17 @@ def default_command_group(default: str):
                 return cmd.invoke(sub)
 
     return DefaultCommandGroup
+
+
+@contextlib.contextmanager
+def resumable(how: str) -> Iterator[None]:
+    """A long job (collect, experts train, eval): Ctrl-C or SIGTERM inside print ``interrupted: HOW`` (one line on
+    stderr, e.g. ``resume with eat-deploy ...``) and exit 130."""
+    from eat_deploy.resume import sigterm_interrupts
+
+    try:
+        with sigterm_interrupts():
+            yield
+    except KeyboardInterrupt:
+        print(f"interrupted: {how}", file=sys.stderr, flush=True)
+        raise typer.Exit(ExitCode.INTERRUPTED) from None

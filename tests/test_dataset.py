@@ -139,3 +139,27 @@ def test_not_hdf5_or_missing(tmp_path):
         open_dataset(tmp_path / "junk.h5")
     with pytest.raises(DatasetError, match="no such"):
         open_dataset(tmp_path / "none.h5")
+
+
+def test_an_interrupted_collect_says_how_to_resume(experts, tmp_path):
+    """Ctrl-C of a real collection: exit 130, one line with the command that resumes it (the same one, without
+    --overwrite), and the file holds whole trajectories only."""
+    import signal
+
+    from interrupting import interrupt_when
+
+    out = tmp_path / "c.h5"
+    args = ["collect", "--experts", str(experts), "--shapes", SPEC, "--trajectories", "5000", "--out", str(out),
+            "--seconds", "0.2", "--envs-per-shape", "1", "--threads", "1", "--overwrite"]
+
+    def under_way(_err: str) -> bool:  # the writer holds the file open (HDF5 locks it): by its size
+        return out.exists() and out.stat().st_size > 100_000
+
+    rc, stdout, stderr = interrupt_when(args, under_way, signal.SIGINT)
+    assert rc == 130 and stdout == "", stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last == ("interrupted: resume with eat-deploy collect --experts " + f"{experts} --shapes '{SPEC}' "
+                    f"--trajectories 5000 --out {out} --seconds 0.2 --envs-per-shape 1 --threads 1"), stderr
+    assert "Traceback" not in stderr
+    with open_dataset(out) as ds:  # consistent: every stored trajectory whole
+        assert ds.num_trajectories > 0

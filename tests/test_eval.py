@@ -95,3 +95,22 @@ def test_eval_embodiment_input_override_and_bad_value(runs):
     assert next(iter(res["policies"].values()))["embodiment_input"] == "raw"
     with pytest.raises(UserError, match="embodiment-input"):
         evaluate([str(runs / "eabc")], "0.3,0.15,0.2", embodiment_input="nearest", **kw)
+
+
+def test_sigterm_of_eval_says_how_to_start_it_again(runs, tmp_path):
+    """A real ``eval`` stopped by SIGTERM after its first policy: exit 130, one line saying it keeps nothing and
+    the command that starts it again; nothing written to --out."""
+    import signal
+
+    from interrupting import interrupt_when
+
+    out = tmp_path / "ev"
+    args = ["eval", "--policy", str(runs / "eat"), "--policy", str(runs / "eabc"), "--grid", CELLS, "--trials", "2",
+            "--agents", "2", "--seconds", "20", "--threads", "1", "--out", str(out)]
+    rc, stdout, stderr = interrupt_when(args, lambda err: "cells > 10" in err, signal.SIGTERM)  # one policy done
+    assert rc == 130 and stdout == "", stderr
+    assert stderr.strip().splitlines()[-1] == (
+        "interrupted: eval keeps no partial results; start it again with eat-deploy eval --policy "
+        f"{runs / 'eat'} --policy {runs / 'eabc'} --grid '{CELLS}' --trials 2 --agents 2 --seconds 20 --threads 1 "
+        f"--out {out}"), stderr
+    assert "Traceback" not in stderr and not (out / "eval.json").exists()

@@ -312,7 +312,29 @@ def test_an_aborted_pool_stops_its_workers_and_sigterm_interrupts_the_grid():
         time.sleep(0.05)
     assert not any(running(p) for p in pids)
     before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(KeyboardInterrupt), grid._sigterm_interrupts():
+    with pytest.raises(KeyboardInterrupt), grid.sigterm_interrupts():
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(1)
     assert signal.getsignal(signal.SIGTERM) is before  # restored after the grid
+
+
+def test_sigterm_of_experts_train_says_how_to_resume_and_marks_the_status_interrupted(tmp_path):
+    """A real ``experts train`` stopped by SIGTERM once its root is training: exit 130, one line with the
+    command that resumes it (``--resume`` added, ``--overwrite`` left out), and status.json says interrupted,
+    nothing running."""
+    import signal
+
+    from interrupting import interrupt_when
+
+    reg, runs = tmp_path / "reg", tmp_path / "runs"
+    status = runs / "status.json"
+    args = ["experts", "train", "--shape", "0.3,0.2,0.2", "--out", str(reg), "--runs", str(runs), "--workers", "1",
+            "--root-max-steps", "10000000", "--overwrite"]
+    rc, stdout, stderr = interrupt_when(args, lambda err: "root race" in err and status.is_file(), signal.SIGTERM)
+    assert rc == 130 and stdout == "", stderr
+    assert stderr.strip().splitlines()[-1] == (
+        f"interrupted: resume with eat-deploy experts train --shape 0.3,0.2,0.2 --out {reg} --runs {runs} "
+        "--workers 1 --root-max-steps 10000000 --resume"), stderr
+    assert "Traceback" not in stderr
+    st = json.loads(status.read_text())
+    assert st["state"] == "interrupted" and st["running"] == [] and st["note"] == "interrupted", st

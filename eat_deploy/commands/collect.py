@@ -7,9 +7,10 @@ from pathlib import Path
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Json, Seed, Threads
+from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Json, Seed, Threads, resumable
 from eat_deploy.data.collect import DEFAULT_TRAJECTORIES, collect
 from eat_deploy.paths import check_writable
+from eat_deploy.resume import resume_command
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
@@ -32,7 +33,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         from rich.progress import Progress
 
         check_writable(out, "dataset")
-        with Progress(console=Console(stderr=True)) as prog:  # stdout carries the result alone
+        again = resumable(f"resume with {resume_command(drop=('--overwrite',))}")  # the same file, appended to
+        with again, Progress(console=Console(stderr=True)) as prog:  # stdout carries the result alone
             task = prog.add_task("collecting", total=None)
 
             def cb(done: int, total: int) -> None:

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_THREADS, Command, EmbodimentText, Json, Threads, parse_command
+from eat_deploy.cli_common import DEFAULT_THREADS, Command, EmbodimentText, Json, Threads, parse_command, resumable
 from eat_deploy.errors import UserError
 from eat_deploy.learning.experts.gate import CHECK_SEED, GATE_EPISODES, GATE_SEED
 from eat_deploy.learning.experts.registry import EXPERTS_DIR, load_manifest
 from eat_deploy.learning.experts.settings import DEFAULT_TASK, TASK_MAX_STEPS
 from eat_deploy.paths import EXPERTS_REGISTRY, EXPERTS_RUNS, check_writable
+from eat_deploy.resume import resume_command
 
 
 def _print_check_table(res: dict) -> None:
@@ -110,12 +111,13 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                           f"({st['wall_s']:.0f} s) {st['note']}", markup=False, highlight=False)
 
         t0 = time.time()
-        man = train_grid(shapes, out, runs, workers, resume, ray,
-                         {"child_max_steps": max_steps, "root_max_steps": root_max_steps, "task": task,
-                          "max_wall_s": max_minutes * 60 if max_minutes else None, "init_policy": init_policy},
-                         grid_name=grid if not shape else "custom", progress=progress, single_dir=single_out,
-                         retry_failed=retry_failed, refine=[Embodiment.parse(r) for r in refine or []],
-                         retry_shapes=[Embodiment.parse(r) for r in retry or []])
+        with resumable(f"resume with {resume_command(add=('--resume',), drop=('--overwrite',))}"):
+            man = train_grid(shapes, out, runs, workers, resume, ray,
+                             {"child_max_steps": max_steps, "root_max_steps": root_max_steps, "task": task,
+                              "max_wall_s": max_minutes * 60 if max_minutes else None, "init_policy": init_policy},
+                             grid_name=grid if not shape else "custom", progress=progress, single_dir=single_out,
+                             retry_failed=retry_failed, refine=[Embodiment.parse(r) for r in refine or []],
+                             retry_shapes=[Embodiment.parse(r) for r in retry or []])
         res = summary(man, out, runs, single_out, time.time() - t0)
         if as_json:
             print(json.dumps(res))

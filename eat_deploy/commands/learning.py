@@ -8,9 +8,10 @@ from pathlib import Path
 
 import typer
 
-from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Command, Json, Seed, Threads, parse_command
+from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Command, Json, Seed, Threads, parse_command, resumable
 from eat_deploy.errors import UserError
 from eat_deploy.paths import check_writable
+from eat_deploy.resume import resume_command
 
 
 def _threads(n: int) -> None:
@@ -180,9 +181,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         from eat_deploy.learning.evaluate import evaluate, write_outputs
 
         seconds = seconds or 20.0
-        res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
-                       nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr),
-                       embodiment_input=embodiment_input, command=parse_command(command))
+        with resumable(f"eval keeps no partial results; start it again with {resume_command()}"):
+            res = evaluate(policy, grid, trials=trials, agents=agents, noisy=noisy, seconds=seconds, seed=seed,
+                           nthread=threads, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr),
+                           embodiment_input=embodiment_input, command=parse_command(command))
         if out is not None:
             res["outputs"] = write_outputs(res, out)
         if as_json:

@@ -12,7 +12,6 @@ grid: finished experts are kept and running ones continue from their checkpoints
 
 from __future__ import annotations
 
-import contextlib
 import json
 import shutil
 import time
@@ -24,6 +23,7 @@ from eat_deploy.learning.experts import registry
 from eat_deploy.learning.experts.runner import train_one
 from eat_deploy.learning.experts.settings import CHILD_SCREEN_EVERY, max_steps, ppo_settings
 from eat_deploy.paths import EXPERTS_REGISTRY, EXPERTS_RUNS
+from eat_deploy.resume import sigterm_interrupts
 
 
 def _distance(a, b) -> float:
@@ -129,38 +129,21 @@ def train_grid(shapes, out_dir: Path = EXPERTS_REGISTRY, run_dir: Path = EXPERTS
     pool = RayPool(ray_address) if ray_address else LocalPool(workers)
     root = grid.stock if grid.stock in todo else (todo[0] if todo else None)
     try:
-        with _sigterm_interrupts():
+        with sigterm_interrupts():
             if root is not None and not grid.finished:
                 grid.race_root(pool, root, max(1, workers if not ray_address else 2), resume)
                 todo = [s for s in todo if s != root]
             grid.status("children")
             grid.children(pool, todo, max(workers, 1), resume, refine_steps, refine_margin)
-            grid.status("done")
-    except BaseException:
+            grid.status("done", state="done")
+    except BaseException as exc:
         pool.abort()  # no orphaned worker keeps training after its grid stopped
+        if isinstance(exc, KeyboardInterrupt):  # Ctrl-C, SIGTERM: nothing runs any more, --resume continues
+            grid.running.clear()
+            grid.status("interrupted", state="interrupted")
         raise
     pool.close()
     return manifest
-
-
-@contextlib.contextmanager
-def _sigterm_interrupts():
-    """SIGTERM ends the grid as Ctrl-C does (its workers stopped), not with orphans left training."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
 
 
 def summary(manifest: dict, out_dir: Path, run_dir: Path, single_dir: Path | None, wall_s: float) -> dict:
@@ -208,9 +191,10 @@ class _Grid:
                 raise UserError(f"--refine {e}: no finished expert {name} in {self.out_dir}")
             self.refining[name] = self.retry[name] = self.finished.pop(name)
 
-    def status(self, note: str = "") -> None:
-        """Rewrite status.json atomically and tell ``progress``."""
-        st = {"updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "finished": len(self.finished),
+    def status(self, note: str = "", state: str = "running") -> None:
+        """Rewrite status.json atomically and tell ``progress``; ``state``: running, done or interrupted."""
+        st = {"updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "state": state,
+              "finished": len(self.finished),
               "passed": sum(r["pass"] for r in self.finished.values()), "total": self.total,
               "running": [j["name"] + j.get("suffix", "") for j in self.running.values()],
               "wall_s": round(time.time() - self.t0, 1), "note": note,

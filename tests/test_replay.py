@@ -165,7 +165,7 @@ def test_mcap_export_reads_back_with_equal_counts(run_log, tmp_path):
             msg = json.loads(message.data)
             if channel.topic == "leg_control_data":
                 assert len(msg["q"]) == 12 and schema.name == "leg_control_data_lcmt"
-                assert set(json.loads(schema.data)["properties"]) == {"q", "qd", "p", "v", "tau_est"}
+                assert set(json.loads(schema.data)["properties"]) == {"q", "qd", "p", "v", "tau_est", "nonfinite"}
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
     assert counts == {k: v["count"] for k, v in s["channels"].items()}
     lcm_ids = {i for i, ch in summary.channels.items() if not ch.topic.startswith("/")}

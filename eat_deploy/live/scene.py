@@ -41,6 +41,7 @@ from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TELEMETRY
 from eat_deploy.guard.modes import Mode as GuardMode
 from eat_deploy.guard.modes import Reason
+from eat_deploy.viewer_json import NONFINITE, NONFINITE_SCHEMA
 from lcm_types import eat_guard_status_t, eat_run_cmd_t, eat_telemetry_t
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
 from sim_twin import robot, urdf
@@ -72,13 +73,14 @@ CONTROLLER_SCHEMA = {
         "sequence": {"type": "integer"}, "mode": {"type": "integer"}, "mode_name": {"type": "string"},
         "safety_event": {"type": "integer"}, "safety_event_name": {"type": "string"},
         "state_age_ms": _NUMBER, "inference_ms": _NUMBER, "period_ms": _NUMBER, "distance_m": _NUMBER,
-        "policy": {"type": "string"}, "embodiment": _NUMBERS,
+        "policy": {"type": "string"}, "embodiment": _NUMBERS, NONFINITE: NONFINITE_SCHEMA,
     },
 }
 POLICY_SCHEMA = {
     "title": "eat_deploy.Policy", "type": "object",
     "description": "the policy's raw action and the joint targets (robot order), and its command when known",
-    "properties": {"action": _NUMBERS, "q_des": _NUMBERS, "command": _NUMBERS, "inference_ms": _NUMBER},
+    "properties": {"action": _NUMBERS, "q_des": _NUMBERS, "command": _NUMBERS, "inference_ms": _NUMBER,
+                   NONFINITE: NONFINITE_SCHEMA},
 }
 ROBOT_DESCRIPTION_SCHEMA = {
     "title": "std_msgs/String", "type": "object", "description": "the robot's URDF",
@@ -209,15 +211,6 @@ def frame_transforms(t_ns: int, table: list[urdf.Joint], q, p=None, quat_wxyz=No
 def log(t_ns: int, level, name: str, message: str) -> bytes:
     """An encoded ``foxglove.Log`` (rare: built with foxglove-sdk's class)."""
     return Log(timestamp=stamp(t_ns), level=level, name=name, message=message).encode()
-
-
-def _finite(values) -> list[float | None]:
-    """JSON numbers (non-finite ones as null) of a decoded LCM array (a list of floats)."""
-    return [v if math.isfinite(v) else None for v in values]
-
-
-def _num(v: float) -> float | None:
-    return v if math.isfinite(v) else None
 
 
 def _label(enum_cls, value: int) -> str:
@@ -367,15 +360,16 @@ class Scene:
         state = {
             "sequence": m.sequence, "mode": m.mode, "mode_name": _label(Mode, m.mode),
             "safety_event": m.safety_event, "safety_event_name": _label(SafetyEvent, m.safety_event),
-            "state_age_ms": _num(m.state_age_ms), "inference_ms": _num(m.inference_ms),
-            "period_ms": period, "distance_m": _num(m.distance_m), "policy": m.policy,
-            "embodiment": _finite(m.embodiment),
+            "state_age_ms": m.state_age_ms, "inference_ms": m.inference_ms, "distance_m": m.distance_m,
+            "policy": m.policy, "embodiment": list(m.embodiment),
         }
+        if period is not None:  # none before the second step
+            state["period_ms"] = period
         out: list[tuple[str, int, object]] = [(CONTROLLER, t, state)]
         if m.mode == Mode.POLICY:
-            policy = {"action": _finite(m.action), "q_des": _finite(m.q_des), "inference_ms": _num(m.inference_ms)}
+            policy = {"action": list(m.action), "q_des": list(m.q_des), "inference_ms": m.inference_ms}
             if self.command is not None:
-                policy["command"] = _finite(np.asarray(self.command, dtype=np.float64).tolist())
+                policy["command"] = np.asarray(self.command, dtype=np.float64).tolist()
             out.append((POLICY, t, policy))
         return out
 

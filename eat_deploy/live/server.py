@@ -23,6 +23,7 @@ import time
 
 import foxglove
 
+from eat_deploy import viewer_json
 from eat_deploy.live import DEFAULT_HOST, DEFAULT_PORT
 from eat_deploy.live import scene as sc
 from sim_twin.embodiment import STOCK, Embodiment
@@ -110,7 +111,7 @@ class LiveView:
             self._described_at = now
             frame.append((sc.ROBOT_DESCRIPTION, time.time_ns(), self._description))
         for topic, t_ns, msg in frame:
-            data = json.dumps(msg, separators=(",", ":")).encode() if isinstance(msg, dict) else msg
+            data = viewer_json.dumps(msg) if isinstance(msg, dict) else msg
             self.channels[topic].log(data, log_time=t_ns)
         self.messages += len(frame)
         self.frames += 1

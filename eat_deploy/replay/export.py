@@ -8,7 +8,9 @@ MCAP, two parts:
   timestamp in ns; ``sequence`` = the LCM event number (mod 2^32).  Messages whose type is unknown
   or that do not decode are exported too, as schema ``lcm_raw`` (``{"fingerprint": hex,
   "data_base64": ...}``), so these topics hold exactly one message per readable LCM event.
-  Non-finite floats become JSON ``null``.
+  Every float is a JSON number (one ``"type"`` per schema field, as Foxglove's and Lichtblick's parser
+  needs): non-finite ones are written +-1e999 and named in the message's ``nonfinite`` list
+  (:mod:`eat_deploy.viewer_json`).
 * the scene, the live view's topics and schemas (:mod:`eat_deploy.live.scene`: ``/joint_states``,
   ``/tf`` ... as ``foxglove.JointStates``, ``foxglove.FrameTransforms`` ... protobuf, and the JSON
   ones), one frame per 10 ``leg_control_data`` messages, for the log's embodiment (the telemetry's,
@@ -26,11 +28,11 @@ from __future__ import annotations
 import base64
 import csv
 import json
-import math
 import re
 import struct
 from pathlib import Path
 
+from eat_deploy import viewer_json
 from eat_deploy.replay.reader import Event
 from lcm_types import eat_telemetry_t, eat_twin_status_t, type_of
 from sim_twin.embodiment import STOCK, Embodiment
@@ -46,8 +48,7 @@ def json_schema(cls) -> dict:
     """A JSON schema for an lcm-gen Python class."""
     props = {}
     for name, tname, dims in zip(cls.__slots__, cls.__typenames__, cls.__dimensions__, strict=True):
-        item = {"type": [_JSON_TYPES.get(tname, "object"), "null"] if tname in ("float", "double")
-                else _JSON_TYPES.get(tname, "object")}
+        item = {"type": _JSON_TYPES[tname]}  # our LCM types nest no other type
         if dims:
             for d in reversed(dims):
                 arr = {"type": "array", "items": item}
@@ -56,14 +57,13 @@ def json_schema(cls) -> dict:
                 item = arr
         item["description"] = f"LCM {tname}" + "".join(f"[{d}]" for d in (dims or []))
         props[name] = item
+    props[viewer_json.NONFINITE] = viewer_json.NONFINITE_SCHEMA
     doc = (cls.__doc__ or "").strip().splitlines()
     return {"type": "object", "title": cls.__name__, "description": doc[0] if doc else cls.__name__,
             "properties": props}
 
 
 def _plain(v):
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
     if isinstance(v, list | tuple):
         return [_plain(x) for x in v]
     if isinstance(v, bytes | bytearray):
@@ -72,6 +72,7 @@ def _plain(v):
 
 
 def message_dict(msg) -> dict:
+    """The fields of a decoded LCM message (floats as they are: :func:`eat_deploy.viewer_json.dumps` writes them)."""
     return {name: _plain(getattr(msg, name)) for name in msg.__slots__}
 
 
@@ -130,7 +131,7 @@ class _SceneWriter:
             self.w.add_attachment(create_time=t_ns, log_time=t_ns, name="mini_cheetah.urdf",
                                   media_type="application/xml", data=urdf)
         for topic, t, msg in frame:
-            data = json.dumps(msg, allow_nan=False, separators=(",", ":")).encode() if isinstance(msg, dict) else msg
+            data = viewer_json.dumps(msg) if isinstance(msg, dict) else msg
             self.w.add_message(channel_id=self.channels[topic], log_time=t, publish_time=t, sequence=0, data=data)
             self.counts[topic] = self.counts.get(topic, 0) + 1
 
@@ -175,7 +176,7 @@ def export_mcap(events: list[Event], path: str | Path) -> dict:
             t_ns = min(int(e.timestamp) * 1000, 2**64 - 1)  # a damaged timestamp may not fit
             w.add_message(channel_id=channels[key], log_time=t_ns, publish_time=t_ns,
                           sequence=e.eventnum & 0xFFFFFFFF,
-                          data=json.dumps(payload, allow_nan=False, separators=(",", ":")).encode())
+                          data=viewer_json.dumps(payload))
             counts[e.channel] = counts.get(e.channel, 0) + 1
             if msg is not None:
                 scene.feed(e.channel, e.data, t_ns)

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration import DATA_DIR, WORK_DIR, find_calibration, read_json
+from lcm_types.channels import LEG_DATA
 from sim_twin import robot
 
 FORMAT = "eat-deploy joint offsets"
@@ -112,7 +113,7 @@ def measure_offsets(events, pose: str = "fold", window_s: float = 1.0) -> dict:
         raise OffsetError(f"unknown calibration pose {pose!r} (known: {', '.join(POSES)})")
     t, q = [], []
     for e in events:
-        if e.channel == "leg_control_data":
+        if e.channel == LEG_DATA:
             try:
                 q.append(decode_leg_control_data(e.data)["q"].astype(np.float64))
             except ValueError:

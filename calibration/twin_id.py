@@ -145,6 +145,7 @@ def simulate_log(path: Path, twin, commands, seconds: float | None = None, t0_us
     the number of events."""
     import lcm
 
+    from lcm_types.channels import COMMAND, LEG_DATA, STATE_ESTIMATOR
     from lcm_types.fast import (
         decode_leg_control_command,
         encode_leg_control_command,
@@ -170,14 +171,14 @@ def simulate_log(path: Path, twin, commands, seconds: float | None = None, t0_us
             while j < len(commands) and commands[j][0] <= t + 1e-9:
                 _, q_des, kp, kd = commands[j]
                 data = encode_leg_control_command(zero, zero, q_des, zero, zero, zero, zero, zero, kp, kd)
-                log.write_event(stamp, "spi_debug_cmd", data)
+                log.write_event(stamp, COMMAND, data)
                 c = decode_leg_control_command(data)
                 twin.set_command(JointCommand.spi_debug(c["q_des"], c["kp_joint"], c["kd_joint"]))
                 j += 1
                 n += 1
             s = twin.state()
-            log.write_event(stamp, "leg_control_data", encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
-            log.write_event(stamp, "state_estimator", encode_state_estimator(
+            log.write_event(stamp, LEG_DATA, encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
+            log.write_event(stamp, STATE_ESTIMATOR, encode_state_estimator(
                 s.position, s.v_world, s.v_body, s.rpy, s.omega_body, s.omega_world, s.quat))
             n += 2
             twin.step(every)

@@ -289,10 +289,10 @@ def _benchmark(number: int = 50_000) -> None:  # pragma: no cover - manual tool
 
     cmd = gen_cmd()
     cases = [
-        ("leg_control_data", gen_data, lambda: encode_leg_control_data(*v12[:5])),
-        ("state_estimator", gen_se, lambda: encode_state_estimator(*v3, q4)),
-        ("microstrain", gen_ms, lambda: encode_microstrain(q4, v3[0], v3[1], v3[2], 123, 4)),
-        ("leg_control_command", gen_cmd, lambda: encode_leg_control_command(*v12)),
+        ("encode_leg_control_data", gen_data, lambda: encode_leg_control_data(*v12[:5])),
+        ("encode_state_estimator", gen_se, lambda: encode_state_estimator(*v3, q4)),
+        ("encode_microstrain", gen_ms, lambda: encode_microstrain(q4, v3[0], v3[1], v3[2], 123, 4)),
+        ("encode_leg_control_command", gen_cmd, lambda: encode_leg_control_command(*v12)),
         (
             "decode_leg_control_command",
             lambda: leg_control_command_lcmt.decode(cmd),

@@ -31,6 +31,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl
 
+from lcm_types.channels import LEG_DATA
+
 #: LCM's default URL (no argument, no $LCM_DEFAULT_URL): host-only multicast
 LCM_DEFAULT_URL = "udpm://239.255.76.67:7667?ttl=0"
 DEFAULT_GROUP, DEFAULT_PORT = "239.255.76.67", 7667
@@ -149,7 +151,7 @@ class PublisherWatch:
     def __init__(
         self,
         url: str | None,
-        channels: Iterable[str] = ("leg_control_data",),
+        channels: Iterable[str] = (LEG_DATA,),
         window: float = 0.25,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -198,11 +200,11 @@ class PublisherWatch:
         self.packets += n
         return n
 
-    def publishers(self, channel: str = "leg_control_data") -> list[tuple[str, int]]:
+    def publishers(self, channel: str = LEG_DATA) -> list[tuple[str, int]]:
         """The sources heard on ``channel`` within the window (after a :meth:`poll`)."""
         return self.tracker.senders(channel, self.clock())
 
-    def second_publisher(self, channel: str = "leg_control_data") -> str | None:
+    def second_publisher(self, channel: str = LEG_DATA) -> str | None:
         """None while at most one sender publishes ``channel``, else the one-line reason to refuse."""
         senders = self.publishers(channel)
         if len(senders) < 2:

@@ -27,11 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lcm_types.channels import COMMAND, LEG_DATA, STATE_ESTIMATOR
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
 
-COMMAND_CHANNEL = "spi_debug_cmd"
-STATE_CHANNEL = "leg_control_data"
-ESTIMATOR_CHANNEL = "state_estimator"
 CONTROL_TICK = 0.002
 BASES = ("free", "fixed")
 
@@ -61,17 +59,17 @@ class Trajectory:
         return float(self.t_state[-1] - self.t_state[0]) if len(self.t_state) else 0.0
 
 
-def extract(events: Iterable, command_channel: str = COMMAND_CHANNEL) -> Trajectory:
+def extract(events: Iterable, command_channel: str = COMMAND) -> Trajectory:
     cmds, states, ests = [], [], []
     for e in events:
         try:
             if e.channel == command_channel:
                 c = decode_leg_control_command(e.data)
                 cmds.append((e.timestamp, c["q_des"], c["kp_joint"], c["kd_joint"]))
-            elif e.channel == STATE_CHANNEL:
+            elif e.channel == LEG_DATA:
                 s = decode_leg_control_data(e.data)
                 states.append((e.timestamp, s["q"], s["qd"]))
-            elif e.channel == ESTIMATOR_CHANNEL:
+            elif e.channel == STATE_ESTIMATOR:
                 s = decode_state_estimator(e.data)
                 ests.append((e.timestamp, s["p"], s["quat"], s["vWorld"], s["omegaBody"]))
         except ValueError:
@@ -79,7 +77,7 @@ def extract(events: Iterable, command_channel: str = COMMAND_CHANNEL) -> Traject
     if not cmds:
         raise NoTrajectory(f"no commands on {command_channel!r} to drive the twin with")
     if len(states) < 2:
-        raise NoTrajectory(f"no joint state on {STATE_CHANNEL!r} to compare with")
+        raise NoTrajectory(f"no joint state on {LEG_DATA!r} to compare with")
     cmds.sort(key=lambda c: c[0])
     states.sort(key=lambda s: s[0])
     ests.sort(key=lambda s: s[0])

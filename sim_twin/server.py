@@ -32,6 +32,7 @@ import lcm
 import numpy as np
 
 from lcm_types import (
+    channels,
     cheetah_visualization_lcmt,
     eat_twin_control_t,
     eat_twin_status_t,
@@ -55,16 +56,6 @@ STATUS_TICK = 0.1
 LOCKSTEP_PERIOD = 0.02  # one policy step
 _ZERO12 = np.zeros(12)
 
-CHANNELS = {
-    "leg_control_data": "leg_control_data",
-    "state_estimator": "state_estimator",
-    "leg_control_command": "leg_control_command",
-    "microstrain": "microstrain",
-    "visualization": "main_cheetah_visualization",
-    "status": "eat_twin_status",
-    "command": "spi_debug_cmd",
-    "control": "eat_twin_control",
-}
 
 
 class TwinControl:
@@ -119,8 +110,8 @@ class TwinServer:
         self._command_bytes = b""
         self._set_rates()
         self._subs = [
-            lc.subscribe(CHANNELS["command"], self._on_command),
-            lc.subscribe(CHANNELS["control"], self._on_control),
+            lc.subscribe(channels.COMMAND, self._on_command),
+            lc.subscribe(channels.TWIN_CONTROL, self._on_control),
         ]
         self._turn_callbacks: list[Callable[[], None]] = []
         #: called as ``observer(channel, data)`` after every message the twin publishes (a live view)
@@ -162,9 +153,9 @@ class TwinServer:
         """One controller tick's messages: joint data, state estimate, applied command."""
         s = self.twin.state()
         c = self.twin.command
-        self._publish(CHANNELS["leg_control_data"], encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
+        self._publish(channels.LEG_DATA, encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
         self._publish(
-            CHANNELS["state_estimator"],
+            channels.STATE_ESTIMATOR,
             encode_state_estimator(s.position, s.v_world, s.v_body, s.rpy, s.omega_body, s.omega_world, s.quat),
         )
         if c is not self._encoded_command:  # commands change at 50 Hz, this runs at 500 Hz
@@ -172,12 +163,12 @@ class TwinServer:
             self._command_bytes = encode_leg_control_command(
                 c.tau_ff, _ZERO12, c.q_des, c.qd_des, _ZERO12, _ZERO12, _ZERO12, _ZERO12, c.kp, c.kd
             )
-        self._publish(CHANNELS["leg_control_command"], self._command_bytes)
+        self._publish(channels.APPLIED_COMMAND, self._command_bytes)
 
     def publish_imu(self, late: bool = False) -> None:
         """One MicroStrain sample: the current one, or (``late``) the one of an IMU period ago."""
         self._good_packets += 1
-        self._publish(CHANNELS["microstrain"],
+        self._publish(channels.IMU,
                       encode_microstrain_sample(self.twin.imu(late), self._good_packets, 0))
 
     def publish_visualization(self) -> None:
@@ -187,7 +178,7 @@ class TwinServer:
         msg.x = d.qpos[:3].tolist()
         msg.quat = d.qpos[3:7].tolist()
         msg.rgba = [0.75, 0.15, 0.12, 1.0]
-        self._publish(CHANNELS["visualization"], msg.encode())
+        self._publish(channels.VISUALIZATION, msg.encode())
 
     def publish_status(self) -> None:
         msg = eat_twin_status_t()
@@ -201,7 +192,7 @@ class TwinServer:
         msg.base_position = t.base_position.tolist()
         msg.base_quat = t.data.qpos[3:7].tolist()
         msg.fell = int(t.fallen())
-        self._publish(CHANNELS["status"], msg.encode())
+        self._publish(channels.TWIN_STATUS, msg.encode())
 
     # --- receiving ------------------------------------------------------------------
     def _record_in(self, channel: str, data: bytes) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import signal
 import subprocess
 
+from lcm_types.channels import LEG_DATA
+
 
 def stopped_on_stale_state(run) -> bool:
     """``eat-deploy run`` damped and exited 4 on stale state: the safety layer's answer to a VM stall of the
@@ -23,7 +25,7 @@ def wait_for_twin_state(url: str, twin, timeout: float = 30.0) -> None:
     import lcm
 
     lc, seen = lcm.LCM(url), []
-    sub = lc.subscribe("leg_control_data", lambda channel, data: seen.append(channel))
+    sub = lc.subscribe(LEG_DATA, lambda channel, data: seen.append(channel))
     end = time.monotonic() + timeout
     while not seen and time.monotonic() < end and twin.poll() is None:
         lc.handle_timeout(100)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from lcm_types.channels import LEG_DATA
 from sim_twin import robot
 
 runner = CliRunner()
@@ -99,7 +100,7 @@ def write_pose_log(path: Path, q: np.ndarray, seconds: float = 2.0, noise: float
     for k in range(int(seconds / 0.002)):
         t = k * 0.002
         qk = q + rng.normal(0, noise, 12) + (0.3 * np.sin(10 * t) if t < moving_first else 0.0)
-        log.write_event(1_700_000_000_000_000 + int(t * 1e6), "leg_control_data",
+        log.write_event(1_700_000_000_000_000 + int(t * 1e6), LEG_DATA,
                         encode_leg_control_data(qk, z, z, z, z))
     log.close()
 

@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 from eat_deploy import cli
 from eat_deploy.exit_codes import ExitCode
+from lcm_types.channels import COMMAND, LEG_DATA, STATE_ESTIMATOR
 
 ROOT = Path(__file__).resolve().parent.parent
 UNDER_A_FILE = "/etc/passwd/x"  # a path below a file: never writable, not even for root
@@ -241,7 +242,7 @@ def test_twin_json_reports_its_run_and_its_log(tmp_path):
     assert 0.1 <= out["sim_time_s"] < 0.11 and out["commands"] == 0 and out["fallen"] is False
     assert out["log"] == str(log)
     channels = {e.channel for e in scan_log(log).events}
-    assert {"leg_control_data", "state_estimator"} <= channels
+    assert {LEG_DATA, STATE_ESTIMATOR} <= channels
 
 
 def test_twin_defaults_to_the_stock_robot():
@@ -264,7 +265,7 @@ def test_calibrate_excite_json_counts_what_it_logged(tmp_path):
     events = scan_log(log).events
     assert out["log"] == str(log) and out["simulated"] is True and out["seed"] == 3
     assert out["events"] == len(events)
-    assert out["commands"] == sum(e.channel == "spi_debug_cmd" for e in events)
+    assert out["commands"] == sum(e.channel == COMMAND for e in events)
     assert out["seconds"] == pytest.approx(3.26)
 
 
@@ -288,4 +289,4 @@ def test_calibrate_excite_on_lcm_without_state_refuses_in_one_line_and_sends_not
     assert res.returncode == ExitCode.REFUSED and res.stdout == ""
     assert one_line(res.stderr) == "error: refusing to start: no fresh state within 0.2 s: no state received; " \
                                    "nothing was sent"
-    assert [e for e in scan_log(log).events if e.channel == "spi_debug_cmd"] == []
+    assert [e for e in scan_log(log).events if e.channel == COMMAND] == []

@@ -21,12 +21,21 @@ from eat_deploy.control.controller import Controller, ControllerConfig, Lockstep
 from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.runners import run_realtime
 from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import COMMAND, GAMEPAD, IMU, LEG_DATA, OWN_ESTIMATE, STATE_ESTIMATOR, TWIN_STATUS
-from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.policy.stand import StandPolicy
 from eat_deploy.realtime import set_realtime_priority
 from lcm_types import eat_telemetry_t, gamepad_lcmt, leg_control_data_lcmt, state_estimator_lcmt
+from lcm_types.channels import (
+    APPLIED_COMMAND,
+    COMMAND,
+    GAMEPAD,
+    IMU,
+    LEG_DATA,
+    OWN_ESTIMATE,
+    STATE_ESTIMATOR,
+    TELEMETRY,
+    TWIN_STATUS,
+)
 from lcm_types.fast import decode_leg_control_command, encode_microstrain
 from sim_twin import robot
 from sim_twin.embodiment import STOCK, Embodiment
@@ -41,7 +50,7 @@ class Wire:
         self.commands: list[dict] = []
         self.telemetry: list[eat_telemetry_t] = []
         lc.subscribe(COMMAND, lambda c, d: self.commands.append(decode_leg_control_command(d)))
-        lc.subscribe(TELEMETRY_CHANNEL, lambda c, d: self.telemetry.append(eat_telemetry_t.decode(d)))
+        lc.subscribe(TELEMETRY, lambda c, d: self.telemetry.append(eat_telemetry_t.decode(d)))
 
     def modes(self) -> list[int]:
         return [t.mode for t in self.telemetry]
@@ -321,11 +330,11 @@ def test_log_holds_every_channel_in_and_out(tmp_path):
     for ch in (
         LEG_DATA,
         STATE_ESTIMATOR,
-        "leg_control_command",
-        "microstrain",
+        APPLIED_COMMAND,
+        IMU,
         TWIN_STATUS,
         COMMAND,
-        TELEMETRY_CHANNEL,
+        TELEMETRY,
     ):
         assert channels.get(ch, 0) > 0, (ch, channels)
     # lcm-logplayer (the standard tool) plays it; onto a private memq:// instance, so no network
@@ -338,10 +347,10 @@ def test_log_holds_every_channel_in_and_out(tmp_path):
             [player, "-v", "-s", "1000", "-l", "memq://", str(path)], capture_output=True, text=True, timeout=60
         )
         assert r.returncode == 0, r.stderr
-        assert "spi_debug_cmd" in r.stdout + r.stderr and "eat_telemetry" in r.stdout + r.stderr
+        assert COMMAND in r.stdout + r.stderr and TELEMETRY in r.stdout + r.stderr
     # our own messages are logged once (when sent), not again when they loop back
     assert channels[COMMAND] == ctrl.commands_sent
-    assert channels[TELEMETRY_CHANNEL] == ctrl.telemetry.sequence
+    assert channels[TELEMETRY] == ctrl.telemetry.sequence
 
 
 @pytest.mark.skipif(os.cpu_count() is not None and os.cpu_count() < 2, reason="needs two cores for two threads")

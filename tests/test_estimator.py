@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lcm_types import eat_twin_control_t, state_estimator_lcmt
+from lcm_types.channels import STATE_ESTIMATOR
 from sim_twin import kinematics, lcm_io, robot
 from sim_twin.embodiment import STOCK, Embodiment
 from sim_twin.env import EnvConfig, LeggedEnv, Randomization
@@ -222,7 +223,7 @@ def serve(estimator: str, noise: SensorNoise | None = None):
     twin = Twin(noise=noise)
     server = TwinServer(twin, lc, estimator=estimator)
     got: list = []
-    lc.subscribe("state_estimator", lambda ch, data: got.append(state_estimator_lcmt.decode(data)))
+    lc.subscribe(STATE_ESTIMATOR, lambda ch, data: got.append(state_estimator_lcmt.decode(data)))
     twin.set_command(JointCommand.spi_debug(robot.DEFAULT_POSE, KP, KD))
     return lc, twin, server, got
 

@@ -28,6 +28,7 @@ from eat_deploy.control import safety
 from eat_deploy.control.excite import DAMPING_S, PERIOD_S
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.replay.reader import scan_log
+from lcm_types.channels import COMMAND, LEG_DATA
 from lcm_types.fast import decode_leg_control_command, encode_leg_control_command, encode_leg_control_data
 
 URL = NETNS_URL
@@ -92,7 +93,7 @@ def _excite_through(log, *args: str) -> tuple[subprocess.Popen, str, str]:
 def _sent(log) -> list[dict]:
     scan = scan_log(log)
     assert not scan.damage, "the log was not closed cleanly"
-    return [decode_leg_control_command(e.data) for e in scan.events if e.channel == "spi_debug_cmd"]
+    return [decode_leg_control_command(e.data) for e in scan.events if e.channel == COMMAND]
 
 
 def _kp(cmd: dict) -> float:
@@ -104,7 +105,7 @@ def test_the_excitation_starts_with_a_move_applies_the_offsets_and_ends_with_the
     f = tmp_path / "joint_offsets.json"
     f.write_text(json.dumps({"offsets": offsets.tolist()}))
     log = tmp_path / "excite.lcmlog"
-    wire = Wire(URL, ("spi_debug_cmd", "leg_control_data"))
+    wire = Wire(URL, (COMMAND, LEG_DATA))
     try:
         proc, out, err = _excite_through(log, "--joint-offsets", str(f), "--json")
     finally:
@@ -117,8 +118,8 @@ def test_the_excitation_starts_with_a_move_applies_the_offsets_and_ends_with_the
     assert res["events"] == len(scan_log(log).events) and res["sent"] == len(_sent(log))
     sent = _sent(log)
     # the first command holds the measured pose (offsets removed, clamped into the target limits, offsets added)
-    t_first, first = wire.of("spi_debug_cmd")[0]
-    q_wire = [m["q"] for t, m in wire.of("leg_control_data") if t < t_first][-1]
+    t_first, first = wire.of(COMMAND)[0]
+    q_wire = [m["q"] for t, m in wire.of(LEG_DATA) if t < t_first][-1]
     q0 = np.clip(q_wire - offsets, safety.JOINT_LOWER, safety.JOINT_UPPER)
     np.testing.assert_allclose(first["q_des"], q0 + offsets, atol=0.03)
     # then a smooth move at the first command's gains to the first target, at least run's 1 s stand-up
@@ -155,13 +156,13 @@ def test_sigterm_soft_stops_then_damps_and_closes_the_log(stand_twin, tmp_path):
     kps = [_kp(c) for c in _sent(log)]
     assert safety.STAND_KP in kps and kps[-N_DAMPING:] == [0.0] * N_DAMPING
     assert wire.kp()[-1] == 0.0
-    stop = [t for t, _ in wire.of("spi_debug_cmd") if t > t_signal]  # the soft stop and damping at 50 Hz
+    stop = [t for t, _ in wire.of(COMMAND) if t > t_signal]  # the soft stop and damping at 50 Hz
     assert len(stop) <= (stop[-1] - t_signal) / PERIOD_S + 2
 
 
 def test_stale_state_during_the_move_damps_at_once(stand_twin, tmp_path):
     log = tmp_path / "excite.lcmlog"
-    wire = Wire(URL, ("spi_debug_cmd", "leg_control_data"))
+    wire = Wire(URL, (COMMAND, LEG_DATA))
     try:
         proc = _excite(log, "--json")
         wire.wait_for(lambda: len(wire.kp()) >= 10, 20, proc)
@@ -173,8 +174,8 @@ def test_stale_state_during_the_move_damps_at_once(stand_twin, tmp_path):
     assert proc.returncode == ExitCode.STALE, err
     res = json.loads(out)
     assert res["safety_event"] == "stale state" and res["damped_at_once"]
-    t_state = wire.of("leg_control_data")[-1][0]
-    after = [(t, float(np.max(m["kp_joint"]))) for t, m in wire.of("spi_debug_cmd") if t > t_state]
+    t_state = wire.of(LEG_DATA)[-1][0]
+    after = [(t, float(np.max(m["kp_joint"]))) for t, m in wire.of(COMMAND) if t > t_state]
     damping = [t for t, kp in after if kp == 0.0]
     driven = [t for t, kp in after if kp > 0.0]  # until the last state is 50 ms old
     assert len(damping) >= N_DAMPING and all(t < damping[0] for t in driven)
@@ -199,11 +200,11 @@ class _Publisher:
         self._thread.join(2)
 
 
-@pytest.mark.parametrize(("channel", "why"), [("leg_control_data", "2 publishers of leg_control_data"),
-                                              ("spi_debug_cmd", "another process is already publishing")])
+@pytest.mark.parametrize(("channel", "why"), [(LEG_DATA, "2 publishers of leg_control_data"),
+                                              (COMMAND, "another process is already publishing")])
 def test_a_second_sender_is_refused_with_nothing_sent(stand_twin, tmp_path, channel, why):
     zero = np.zeros(12)
-    data = (encode_leg_control_data(zero, zero, zero, zero, zero) if channel == "leg_control_data" else
+    data = (encode_leg_control_data(zero, zero, zero, zero, zero) if channel == LEG_DATA else
             encode_leg_control_command(zero, zero, zero, zero, zero, zero, zero, zero, zero, np.ones(12)))
     log = tmp_path / "excite.lcmlog"
     other = _Publisher(channel, data, 100.0)

@@ -14,6 +14,7 @@ import pytest
 
 from eat_deploy.errors import UserError
 from eat_deploy.learning.gap import GAP_SUITE, NOMINAL, Perturbation, parse_perturb, perturbations
+from lcm_types.channels import TWIN_CONTROL
 from sim_twin import robot
 from sim_twin.twin import CONTROL_TICK, JointCommand, Twin
 
@@ -163,12 +164,12 @@ def test_set_terrain_over_lcm_refuses_the_kinds_the_message_cannot_carry():
     server = TwinServer(Twin(terrain=Terrain("sill")), lc)
     msg = eat_twin_control_t()
     msg.command, msg.terrain = TwinControl.SET_TERRAIN, 3
-    lc.publish("eat_twin_control", msg.encode())
+    lc.publish(TWIN_CONTROL, msg.encode())
     server.poll()
     assert server.stats.bad_commands == 1 and server.twin.terrain.kind == "sill"
     assert "code 3 is not one eat_twin_control carries" in server.last_error and "--terrain" in server.last_error
     msg.terrain = 1
-    lc.publish("eat_twin_control", msg.encode())
+    lc.publish(TWIN_CONTROL, msg.encode())
     server.poll()
     assert server.stats.bad_commands == 1 and server.twin.terrain.kind == "step"
     server.close()

@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 
 from eat_deploy.control import safety, soft_stop
-from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, StateStore
+from eat_deploy.control.state import StateStore
 from eat_deploy.exit_codes import ExitCode
-from eat_deploy.guard.guard import PERIOD_S, RUN_COMMAND, STATUS, Guard, GuardConfig
+from eat_deploy.guard.guard import PERIOD_S, Guard, GuardConfig
 from eat_deploy.guard.modes import Mode, Reason
 from lcm_types import eat_guard_status_t, eat_run_cmd_t, gamepad_lcmt
+from lcm_types.channels import COMMAND, GAMEPAD, GUARD_STATUS, LEG_DATA, RUN_COMMAND
 from lcm_types.fast import (
     decode_leg_control_command,
     decode_leg_control_data,
@@ -108,7 +109,7 @@ class Bench:
         self.wire: list[tuple[float, dict]] = []  # (time seen, decoded spi_debug_cmd)
         self.status: list[eat_guard_status_t] = []
         self.lc.subscribe(COMMAND, lambda c, d: self.wire.append((self.clock(), decode_leg_control_command(d))))
-        self.lc.subscribe(STATUS, lambda c, d: self.status.append(eat_guard_status_t.decode(d)))
+        self.lc.subscribe(GUARD_STATUS, lambda c, d: self.status.append(eat_guard_status_t.decode(d)))
         self.guard = Guard(self.lc, GuardConfig(gamepad=gamepad, **config), clock=self.clock)
         self.sender = Sender(self.lc, self.clock, policy)
         self.sender.active = False
@@ -531,8 +532,8 @@ def test_the_realtime_loop_answers_silence_after_50_ms():
     import time
 
     from eat_deploy.control.bench import TwinThread
-    from eat_deploy.control.state import STATE_ESTIMATOR
     from eat_deploy.guard.runner import run_guard
+    from lcm_types.channels import STATE_ESTIMATOR
 
     lc_twin, lc_guard = lcm.LCM("memq://"), lcm.LCM("memq://")
     for ch in (LEG_DATA, STATE_ESTIMATOR):

@@ -18,6 +18,7 @@ from wire import Wire
 
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.faults import stack
+from lcm_types.channels import COMMAND
 
 URL = NETNS_URL
 netns = pytest.mark.netns
@@ -35,11 +36,11 @@ def _guard_on_terminal(slave: int) -> subprocess.Popen:
 
 
 def _walking(wire: Wire, since: float, timeout: float = 30.0) -> None:
-    wire.wait_for(lambda: sum(t > since for t, _ in wire.of("spi_debug_cmd")) > 300, timeout)
+    wire.wait_for(lambda: sum(t > since for t, _ in wire.of(COMMAND)) > 300, timeout)
 
 
 def _damped_after(wire: Wire, t0: float) -> bool:
-    return any(t > t0 and np.all(m["kp_joint"] == 0) for t, m in wire.of("spi_debug_cmd"))
+    return any(t > t0 and np.all(m["kp_joint"] == 0) for t, m in wire.of(COMMAND))
 
 
 @netns

@@ -12,8 +12,8 @@ from eat_deploy.control.controller import Mode
 from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.setup import resolve_policy
-from eat_deploy.control.state import IMU, OWN_ESTIMATE
 from eat_deploy.exit_codes import ExitCode
+from lcm_types.channels import COMMAND, IMU, OWN_ESTIMATE
 from lcm_types.fast import decode_leg_control_command, decode_state_estimator
 from sim_twin.embodiment import Embodiment
 
@@ -23,7 +23,7 @@ E = Embodiment(0.30, 0.195, 0.195)
 def _make(seconds=None, **overrides):
     loop, ctrl, server, _ = build_in_process(resolve_policy("eat"), E, seconds=seconds, config_overrides=overrides)
     sent, estimates = [], []
-    ctrl.lc.subscribe("spi_debug_cmd", lambda c, d: sent.append(decode_leg_control_command(d)))
+    ctrl.lc.subscribe(COMMAND, lambda c, d: sent.append(decode_leg_control_command(d)))
     ctrl.lc.subscribe(OWN_ESTIMATE, lambda c, d: estimates.append(decode_state_estimator(d)))
     return loop, ctrl, server, sent, estimates
 

@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+from lcm_types.channels import LEG_DATA, STATE_ESTIMATOR
 from sim_twin.lcm_net import LcmUrl, PublisherWatch, SenderTracker, network_refusal, parse_packet
 
 
@@ -55,7 +56,7 @@ def test_url_parts():
 
 def test_parse_packet():
     short = struct.pack(">II", 0x4C433032, 41) + b"leg_control_data\0" + b"payload"
-    assert parse_packet(short) == (41, "leg_control_data")
+    assert parse_packet(short) == (41, LEG_DATA)
     first = struct.pack(">IIIIHH", 0x4C433033, 42, 100000, 0, 0, 2) + b"big\0" + b"x" * 10
     later = struct.pack(">IIIIHH", 0x4C433033, 42, 100000, 60000, 1, 2) + b"x" * 10
     assert parse_packet(first) == (42, "big") and parse_packet(later) == (42, None)
@@ -64,13 +65,13 @@ def test_parse_packet():
 
 def test_sender_tracker_counts_senders_active_in_the_window():
     t = SenderTracker(window=0.25)
-    t.observe("leg_control_data", ("10.0.0.2", 5000), 0.0)
-    t.observe("leg_control_data", ("10.0.0.2", 5000), 0.1)
-    assert t.senders("leg_control_data", 0.2) == [("10.0.0.2", 5000)]
-    t.observe("leg_control_data", ("10.0.0.9", 6000), 0.2)  # a twin joins
-    assert len(t.senders("leg_control_data", 0.3)) == 2
-    assert t.senders("leg_control_data", 0.4) == [("10.0.0.9", 6000)]  # the first went quiet (restarted)
-    assert t.senders("state_estimator", 0.3) == []
+    t.observe(LEG_DATA, ("10.0.0.2", 5000), 0.0)
+    t.observe(LEG_DATA, ("10.0.0.2", 5000), 0.1)
+    assert t.senders(LEG_DATA, 0.2) == [("10.0.0.2", 5000)]
+    t.observe(LEG_DATA, ("10.0.0.9", 6000), 0.2)  # a twin joins
+    assert len(t.senders(LEG_DATA, 0.3)) == 2
+    assert t.senders(LEG_DATA, 0.4) == [("10.0.0.9", 6000)]  # the first went quiet (restarted)
+    assert t.senders(STATE_ESTIMATOR, 0.3) == []
 
 
 def test_no_watch_without_udpm():
@@ -86,21 +87,21 @@ def test_the_watch_sees_a_second_publisher_of_leg_control_data(netns_url):
     with PublisherWatch.open(netns_url) as watch:
         robot, twin, listener = lcm.LCM(netns_url), lcm.LCM(netns_url), lcm.LCM(netns_url)
         got = []
-        listener.subscribe("leg_control_data", lambda c, d: got.append(d))
+        listener.subscribe(LEG_DATA, lambda c, d: got.append(d))
         for _ in range(5):
-            robot.publish("leg_control_data", b"r" * 240)
-            robot.publish("state_estimator", b"s" * 88)
+            robot.publish(LEG_DATA, b"r" * 240)
+            robot.publish(STATE_ESTIMATOR, b"s" * 88)
             time.sleep(0.002)
         time.sleep(0.02)
         watch.poll()
         assert len(watch.publishers()) == 1 and watch.second_publisher() is None
         for _ in range(5):
-            twin.publish("leg_control_data", b"t" * 240)
+            twin.publish(LEG_DATA, b"t" * 240)
             time.sleep(0.002)
         time.sleep(0.02)
         watch.poll()
         assert len(watch.publishers()) == 2 and "2 publishers of leg_control_data" in watch.second_publisher()
-        assert watch.publishers("state_estimator") == []  # not watched
+        assert watch.publishers(STATE_ESTIMATOR) == []  # not watched
         while listener.handle_timeout(10) > 0:
             pass
         assert len(got) == 10  # LCM's own subscriber still gets every message

@@ -15,6 +15,7 @@ import pytest
 
 import lcm_types
 from lcm_types import PROJECT_TYPES, ROBOT_TYPES, TYPES_BY_FINGERPRINT, fast
+from lcm_types.channels import LEG_DATA
 from lcm_types.regenerate import generate
 
 PACKAGE_DIR = Path(lcm_types.__file__).resolve().parent
@@ -418,12 +419,12 @@ def test_memq_round_trip():
     def handler(channel, data):
         received.append((channel, lcm_types.leg_control_data_lcmt.decode(data), data))
 
-    sub = lc.subscribe("leg_control_data", handler)
+    sub = lc.subscribe(LEG_DATA, handler)
     try:
         rng = np.random.default_rng(42)
         values = _arrays(rng, *(12,) * 5)
         data = fast.encode_leg_control_data(*values)
-        lc.publish("leg_control_data", data)
+        lc.publish(LEG_DATA, data)
         lc.publish("other_channel", lcm_types.state_estimator_lcmt().encode())
         for _ in range(10):
             if received:
@@ -431,7 +432,7 @@ def test_memq_round_trip():
             lc.handle_timeout(200)
         assert len(received) == 1
         channel, msg, raw = received[0]
-        assert channel == "leg_control_data"
+        assert channel == LEG_DATA
         assert raw == data
         np.testing.assert_array_equal(np.array(msg.q, dtype=np.float32), values[0].astype(np.float32))
         np.testing.assert_array_equal(np.array(msg.tau_est, dtype=np.float32), values[4].astype(np.float32))

@@ -30,6 +30,7 @@ import pytest
 from conftest import NETNS_URL
 from sessions import interrupt_and_wait, wait_for_twin_state
 
+from lcm_types.channels import COMMAND, LEG_DATA, STATE_ESTIMATOR
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
 
 websockets = pytest.importorskip("websockets")
@@ -107,9 +108,9 @@ class LcmTap(threading.Thread):
     def __init__(self) -> None:
         super().__init__(daemon=True)
         self.lc = lcm.LCM(URL + "&recv_buf_size=8388608")
-        self.raw: dict[str, list[bytes]] = {"leg_control_data": [], "state_estimator": [], "spi_debug_cmd": []}
-        self.lc.subscribe("leg_control_data", self._on_leg)
-        for channel in ("state_estimator", "spi_debug_cmd"):
+        self.raw: dict[str, list[bytes]] = {LEG_DATA: [], STATE_ESTIMATOR: [], COMMAND: []}
+        self.lc.subscribe(LEG_DATA, self._on_leg)
+        for channel in (STATE_ESTIMATOR, COMMAND):
             self.lc.subscribe(channel, lambda c, d: self.raw[c].append(d))
         self.leg_times: list[float] = []
         self.stop = threading.Event()
@@ -129,9 +130,9 @@ class LcmTap(threading.Thread):
 
     def decoded(self) -> tuple[list, list, list]:
         """(leg_control_data, state_estimator, spi_debug_cmd) messages heard, decoded."""
-        return ([decode_leg_control_data(d) for d in self.raw["leg_control_data"]],
-                [decode_state_estimator(d) for d in self.raw["state_estimator"]],
-                [decode_leg_control_command(d) for d in self.raw["spi_debug_cmd"]])
+        return ([decode_leg_control_data(d) for d in self.raw[LEG_DATA]],
+                [decode_state_estimator(d) for d in self.raw[STATE_ESTIMATOR]],
+                [decode_leg_control_command(d) for d in self.raw[COMMAND]])
 
 
 def key(values) -> tuple[float, ...]:
@@ -330,7 +331,7 @@ def test_exported_mcap_has_foxglove_schemas_and_the_logs_values(run_log, tmp_pat
     s = json.loads(r.stdout)
     assert s["mcap"]["embodiment"] == pytest.approx([0.3, 0.2, 0.2])
     events = scan_log(run_log).events
-    leg_events = [e for e in events if e.channel == "leg_control_data"]
+    leg_events = [e for e in events if e.channel == LEG_DATA]
     legs: dict[int, list] = {}
     for e in leg_events:
         legs.setdefault(e.timestamp * 1000, []).append(decode_leg_control_data(e.data))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from eat_deploy.exit_codes import ExitCode
+from lcm_types.channels import IMU, OWN_ESTIMATE
 
 WALK_S = 3.0
 
@@ -57,7 +58,7 @@ def test_replay_recomputes_the_online_estimate(cheater_log):
     from sim_twin.embodiment import Embodiment
 
     out, rec, _ = evaluate(scan_log(cheater_log).events, Embodiment.parse("0.30,0.195,0.195"))
-    own = out["eat_estimate"]
+    own = out[OWN_ESTIMATE]
     assert own["compared"] >= 75  # one per command, the loopback copies skipped
     assert own["max_rel_diff"] <= 1e-6 and own["equal"], own
     assert out["reference_kind"] == "twin-cheater", out["reference"]
@@ -74,11 +75,11 @@ def test_replay_estimate_cli_json_and_plot(cheater_log, tmp_path):
     res = CliRunner().invoke(app, ["replay", "estimate", str(cheater_log), "--json", "--plot", str(png)])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
-    assert out["reference_kind"] == "twin-cheater" and out["eat_estimate"]["equal"] is True
+    assert out["reference_kind"] == "twin-cheater" and out[OWN_ESTIMATE]["equal"] is True
     assert set(out["vx"]) == {"mean", "rms", "p99_abs"} and png.stat().st_size > 10_000
     # the old form stays what it was
     res = CliRunner().invoke(app, ["replay", str(cheater_log), "--json"])
-    assert res.exit_code == 0 and json.loads(res.stdout)["channels"]["eat_estimate"]["count"] > 0
+    assert res.exit_code == 0 and json.loads(res.stdout)["channels"][OWN_ESTIMATE]["count"] > 0
 
 
 def test_replay_estimate_on_a_log_without_imu_is_one_line(cheater_log, tmp_path, monkeypatch, capsys):
@@ -86,13 +87,13 @@ def test_replay_estimate_on_a_log_without_imu_is_one_line(cheater_log, tmp_path,
     from eat_deploy.replay.reader import scan_log, write_log
 
     bare = tmp_path / "no_imu.lcmlog"
-    write_log(bare, [e for e in scan_log(cheater_log).events if e.channel != "microstrain"])
+    write_log(bare, [e for e in scan_log(cheater_log).events if e.channel != IMU])
     monkeypatch.setattr(sys, "argv", ["eat-deploy", "replay", "estimate", str(bare)])
     with pytest.raises(SystemExit) as exc:
         cli.main()
     err = capsys.readouterr().err.strip()
     assert exc.value.code == ExitCode.NOTHING_TO_COMPARE
-    assert len(err.splitlines()) == 1 and "microstrain" in err and "Traceback" not in err, err
+    assert len(err.splitlines()) == 1 and IMU in err and "Traceback" not in err, err
 
 
 def test_bench_estimator_cli_on_one_short_row():

@@ -15,7 +15,6 @@ from eat_deploy.control import safety
 from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock, Mode
 from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.policy_step import ObsSpec, StepResult, act_batch, step, valid_actions
-from eat_deploy.control.telemetry import TELEMETRY_CHANNEL
 from eat_deploy.evolve.trial import TrialSpec, run_twin_trial
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.learning.evaluate import rollout
@@ -25,6 +24,7 @@ from eat_deploy.policy.stand import StandPolicy
 from eat_deploy.replay.check_policy import check_policy
 from eat_deploy.replay.reader import scan_log
 from lcm_types import eat_telemetry_t
+from lcm_types.channels import TELEMETRY
 from sim_twin import robot
 from sim_twin.embodiment import PAPER_STOCK, STOCK
 from sim_twin.policy_io import (
@@ -91,7 +91,7 @@ def ramp(n: int) -> np.ndarray:
 def run_controller(policy, seconds: float, log=None):
     loop, ctrl, server, rec = build_in_process(policy, STOCK, seconds=seconds, log=log)
     telemetry: list[eat_telemetry_t] = []
-    ctrl.lc.subscribe(TELEMETRY_CHANNEL, lambda c, d: telemetry.append(eat_telemetry_t.decode(d)))
+    ctrl.lc.subscribe(TELEMETRY, lambda c, d: telemetry.append(eat_telemetry_t.decode(d)))
     try:
         loop.run()
     finally:

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.replay.reader import HEADER_SIZE, scan_log, write_log
+from lcm_types.channels import COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR, TELEMETRY
 
 runner = CliRunner()
 
@@ -74,10 +75,10 @@ def test_summary_json(run_log):
         counts[ch] = counts.get(ch, 0) + 1
     assert s["events"] == sum(counts.values()) and not s["damaged"] and s["damage_offset"] is None
     assert {k: v["count"] for k, v in s["channels"].items()} == counts
-    assert s["channels"]["leg_control_data"]["type"] == "leg_control_data_lcmt"
-    assert s["channels"]["eat_telemetry"]["type"] == "eat_telemetry_t"
-    assert s["channels"]["spi_debug_cmd"]["type"] == "leg_control_command_lcmt"
-    assert s["duration_s"] > 0 and s["channels"]["microstrain"]["rate_hz"] > 0
+    assert s["channels"][LEG_DATA]["type"] == "leg_control_data_lcmt"
+    assert s["channels"][TELEMETRY]["type"] == "eat_telemetry_t"
+    assert s["channels"][COMMAND]["type"] == "leg_control_command_lcmt"
+    assert s["duration_s"] > 0 and s["channels"][IMU]["rate_hz"] > 0
 
 
 def test_check_policy_reports_zero_difference(run_log, policy_dir):
@@ -163,7 +164,7 @@ def test_mcap_export_reads_back_with_equal_counts(run_log, tmp_path):
                 continue
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             msg = json.loads(message.data)
-            if channel.topic == "leg_control_data":
+            if channel.topic == LEG_DATA:
                 assert len(msg["q"]) == 12 and schema.name == "leg_control_data_lcmt"
                 assert set(json.loads(schema.data)["properties"]) == {"q", "qd", "p", "v", "tau_est"}
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
@@ -178,7 +179,7 @@ def test_csv_export(run_log, tmp_path):
     s = json.loads(r.stdout)
     lines = (tmp_path / "csv" / "leg_control_data.csv").read_text().splitlines()
     assert lines[0].startswith("timestamp_us,t_s,eventnum,q_0,q_1")
-    assert len(lines) - 1 == s["channels"]["leg_control_data"]["count"]
+    assert len(lines) - 1 == s["channels"][LEG_DATA]["count"]
     assert s["csv"]["rows"] == {k: v["count"] for k, v in s["channels"].items()}
 
 
@@ -201,9 +202,9 @@ def test_republish_filter_seek_loop_and_speed(run_log):
     # seek a third into the log: its wall-clock length depends on how fast this machine ran the demo
     start_s = (events[-1].timestamp - events[0].timestamp) / 1e6 / 3
     chosen = select(events, "spi_.*", start_s=start_s)
-    assert chosen and all(e.channel == "spi_debug_cmd" for e in chosen)
+    assert chosen and all(e.channel == COMMAND for e in chosen)
     assert all(e.timestamp >= events[0].timestamp + start_s * 1e6 for e in chosen)
-    assert len(chosen) < sum(e.channel == "spi_debug_cmd" for e in events)  # the seek skipped some
+    assert len(chosen) < sum(e.channel == COMMAND for e in events)  # the seek skipped some
     res = republish(events, lc, speed=0, channel_regex="spi_.*", start_s=start_s, loops=2,
                     on_event=lambda e: lc.handle_timeout(0))
     while lc.handle_timeout(0) > 0:
@@ -219,10 +220,10 @@ def test_republish_filter_seek_loop_and_speed(run_log):
 
 def test_cli_republish_to_memq(run_log):
     r = cli("replay", str(run_log), "--republish", "--lcm-url", "memq://", "--speed", "0", "--channel",
-            "eat_telemetry", "--loop", "--loops", "3", "--json")
+            TELEMETRY, "--loop", "--loops", "3", "--json")
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
-    assert s["republish"]["published"] == 3 * s["channels"]["eat_telemetry"]["count"]
+    assert s["republish"]["published"] == 3 * s["channels"][TELEMETRY]["count"]
 
 
 def test_truncated_log_replays_its_intact_prefix(run_log, policy_dir, tmp_path):
@@ -378,9 +379,9 @@ def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir)
             "--policy", str(policy_dir), "--twin")
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
-    for ch in ("leg_control_data", "state_estimator", "microstrain", "spi_debug_cmd", "eat_telemetry"):
+    for ch in (LEG_DATA, STATE_ESTIMATOR, IMU, COMMAND, TELEMETRY):
         assert s["channels"][ch]["count"] > 0, ch
-    assert s["channels"]["leg_control_data"]["rate_hz"] > 300
+    assert s["channels"][LEG_DATA]["rate_hz"] > 300
     from eat_deploy.replay.export import read_mcap_counts
 
     assert read_mcap_counts(tmp_path / "l.mcap") == {k: v["count"] for k, v in s["channels"].items()}
@@ -389,4 +390,4 @@ def test_lcm_logger_records_twin_and_controller(netns_url, tmp_path, policy_dir)
     print("lcm-logger log: twin error rms", s["twin"]["rms_rad"], "max", s["twin"]["max_rad"])
     # the twin's own --log log
     r = cli("replay", str(twin_log), "--json")
-    assert r.exit_code == 0 and json.loads(r.stdout)["channels"]["spi_debug_cmd"]["count"] > 0
+    assert r.exit_code == 0 and json.loads(r.stdout)["channels"][COMMAND]["count"] > 0

@@ -23,6 +23,7 @@ from eat_deploy.exit_codes import ExitCode
 from eat_deploy.faults import stack
 from eat_deploy.faults.wire import Wire
 from lcm_types import eat_run_cmd_t
+from lcm_types.channels import COMMAND, RUN_COMMAND, TWIN_STATUS
 
 URL = NETNS_URL
 CLI = stack.CLI
@@ -104,7 +105,7 @@ def test_run_without_guard_ends_in_the_soft_stop():
         _stop(twin)
         wire.close()
     assert run.returncode == ExitCode.OK, err
-    cmds = wire.of("spi_debug_cmd")
+    cmds = wire.of(COMMAND)
     policy = [i for i, (_, c) in enumerate(cmds) if np.allclose(c["kp_joint"], safety.POLICY_KP)]
     stop = cmds[policy[-1] + 1:]
     held = [(t, c) for t, c in stop if np.allclose(c["kp_joint"], safety.STAND_KP)]
@@ -112,7 +113,7 @@ def test_run_without_guard_ends_in_the_soft_stop():
     assert held and damping and held[-1][0] < damping[0][0]
     assert held[-1][0] - held[0][0] >= 1.2  # stand, hold, then the one-second lowering
     assert np.allclose(held[-1][1]["q_des"], CROUCH_POSE, atol=0.05)
-    during = [m for t, m in wire.of("eat_twin_status") if held[0][0] <= t <= damping[0][0]]
+    during = [m for t, m in wire.of(TWIN_STATUS) if held[0][0] <= t <= damping[0][0]]
     assert min(m.base_position[2] for m in during) < 0.17 and not any(m.fell for m in during)  # lowered, not fallen
 
 
@@ -131,18 +132,18 @@ def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped(tmp_path):
         s = json.loads(out)
         assert s["foreign_commands"] == 0 and s["policy_steps"] >= 95, s
         # the run's own log holds every eat_run_cmd as sent (this listener may drop a packet on a loaded machine)
-        logged = [eat_run_cmd_t.decode(e.data) for e in lcm.EventLog(str(log), "r") if e.channel == "eat_run_cmd"]
+        logged = [eat_run_cmd_t.decode(e.data) for e in lcm.EventLog(str(log), "r") if e.channel == RUN_COMMAND]
         assert [m.sequence for m in logged] == list(range(1, len(logged) + 1)) and logged[-1].mode == 5
-        sent = wire.of("eat_run_cmd")
+        sent = wire.of(RUN_COMMAND)
         assert len(sent) >= 0.95 * len(logged), (len(sent), len(logged))
-        forwarded = {tuple(np.float32(c["q_des"])) for _, c in wire.of("spi_debug_cmd")}
+        forwarded = {tuple(np.float32(c["q_des"])) for _, c in wire.of(COMMAND)}
         walking = [m for _, m in sent if m.mode == 3]
         seen = sum(tuple(np.float32(m.q_des)) in forwarded for m in walking)  # the guard forwarded them
         assert walking and seen >= 0.95 * len(walking), (seen, len(walking))  # (this listener may drop a packet)
         # then: a second run, killed mid-walk
         n0 = len(wire.events)
         run = _run("--wait-timeout", "10")
-        _wait_for(run, wire, lambda: sum(c == "eat_run_cmd" and m.mode == 3 for _, c, m in wire.events[n0:]) > 50,
+        _wait_for(run, wire, lambda: sum(c == RUN_COMMAND and m.mode == 3 for _, c, m in wire.events[n0:]) > 50,
                   timeout=30)
         run.send_signal(signal.SIGKILL)
         run.wait(5)
@@ -163,16 +164,16 @@ def test_run_through_the_guard_walks_and_a_killed_run_is_soft_stopped(tmp_path):
     assert g["exit_code"] == ExitCode.TAKEOVER and g["reasons"] == ["silence"], g
     assert g["takeover_latency_ms"] <= 60.0, g
     events = wire.events[n0:]
-    last_run = max(t for t, c, _ in events if c == "eat_run_cmd")
+    last_run = max(t for t, c, _ in events if c == RUN_COMMAND)
     # the guard's own commands: after run's last one, leaving out its forwarded copies of run's commands
     # (forwarding takes a few ms, more on a loaded machine)
-    ran = {tuple(np.float32(m.q_des)) for _, c, m in events if c == "eat_run_cmd"}
+    ran = {tuple(np.float32(m.q_des)) for _, c, m in events if c == RUN_COMMAND}
     after = [(t, m) for t, c, m in events
-             if c == "spi_debug_cmd" and t > last_run and tuple(np.float32(m["q_des"])) not in ran]
+             if c == COMMAND and t > last_run and tuple(np.float32(m["q_des"])) not in ran]
     gap_ms = (after[0][0] - last_run) * 1e3
     print(f"last eat_run_cmd -> first takeover command on the wire: {gap_ms:.1f} ms")
     assert gap_ms <= 60.0 and np.allclose(after[0][1]["kp_joint"], safety.STAND_KP)
     damp_at = next(t for t, m in after if np.all(m["kp_joint"] == 0))
-    z = [m.base_position[2] for t, c, m in events if c == "eat_twin_status" and last_run <= t <= damp_at]
+    z = [m.base_position[2] for t, c, m in events if c == TWIN_STATUS and last_run <= t <= damp_at]
     assert z and min(z) > 0.11, z  # above the crouch until the damping: no fall
-    assert not any(m.fell for t, c, m in events if c == "eat_twin_status" and last_run <= t <= damp_at)
+    assert not any(m.fell for t, c, m in events if c == TWIN_STATUS and last_run <= t <= damp_at)

@@ -23,6 +23,7 @@ import pytest
 from sessions import wait_for_twin_state
 
 from lcm_types import eat_telemetry_t
+from lcm_types.channels import APPLIED_COMMAND, COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR, TELEMETRY, TWIN_STATUS
 from lcm_types.fast import decode_leg_control_command
 
 pytestmark = [
@@ -99,16 +100,16 @@ def _events(path: Path):
 
 def _damping_gap_ms(events) -> tuple[float, list]:
     """(ms from the last state message to the first damping command after it, commands from then on)."""
-    last_state = max(e.timestamp for e in events if e.channel in ("leg_control_data", "state_estimator"))
+    last_state = max(e.timestamp for e in events if e.channel in (LEG_DATA, STATE_ESTIMATOR))
     damping = [
         e.timestamp
         for e in events
-        if e.channel == "spi_debug_cmd"
+        if e.channel == COMMAND
         and e.timestamp > last_state
         and np.all(decode_leg_control_command(e.data)["kp_joint"] == 0)
     ]
     assert damping, "no damping command after the last state"
-    after = [e for e in events if e.channel == "spi_debug_cmd" and e.timestamp >= damping[0]]
+    after = [e for e in events if e.channel == COMMAND and e.timestamp >= damping[0]]
     return (damping[0] - last_state) / 1e3, after
 
 
@@ -173,15 +174,15 @@ def test_killing_the_twin_mid_walk_gets_damping_within_60_ms(tmp_path):
     # the log is a standard LCM log holding every channel in and out
     channels = {e.channel for e in events}
     assert {
-        "leg_control_data",
-        "state_estimator",
-        "leg_control_command",
-        "microstrain",
-        "spi_debug_cmd",
-        "eat_telemetry",
-        "eat_twin_status",
+        LEG_DATA,
+        STATE_ESTIMATOR,
+        APPLIED_COMMAND,
+        IMU,
+        COMMAND,
+        TELEMETRY,
+        TWIN_STATUS,
     } <= channels
-    telemetry = [eat_telemetry_t.decode(e.data) for e in events if e.channel == "eat_telemetry"]
+    telemetry = [eat_telemetry_t.decode(e.data) for e in events if e.channel == TELEMETRY]
     assert any(t.safety_event == 1 for t in telemetry) and telemetry[-1].mode == 5
 
 
@@ -292,11 +293,11 @@ def test_lockstep_over_lcm_matches_in_process(tmp_path):
             _stop(twin)
         _stop(run)
     assert run.returncode == 0, err
-    lcm_tel = [eat_telemetry_t.decode(e.data) for e in _events(log) if e.channel == "eat_telemetry"]
+    lcm_tel = [eat_telemetry_t.decode(e.data) for e in _events(log) if e.channel == TELEMETRY]
 
     loop, ctrl, server, _ = build_in_process(load_policy(policy_dir), Embodiment(0.3, 0.2, 0.2), seconds=float(seconds))
     ref_tel: list[eat_telemetry_t] = []
-    ctrl.lc.subscribe("eat_telemetry", lambda c, d: ref_tel.append(eat_telemetry_t.decode(d)))
+    ctrl.lc.subscribe(TELEMETRY, lambda c, d: ref_tel.append(eat_telemetry_t.decode(d)))
     loop.run()
     while ctrl.lc.handle_timeout(0) > 0:
         pass

@@ -11,10 +11,10 @@ import numpy as np
 
 from eat_deploy.control.in_process import build_in_process
 from eat_deploy.control.modes import Mode
-from eat_deploy.control.state import GAMEPAD
 from eat_deploy.control.steering import DEAD_ZONE, RATE_LIMIT
 from eat_deploy.policy.base import load_policy
 from lcm_types import gamepad_lcmt
+from lcm_types.channels import GAMEPAD
 from sim_twin.embodiment import Embodiment
 
 POLICY = "expert-v2-trial"

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from lcm_types import leg_control_command_lcmt, leg_control_data_lcmt, microstrain_lcmt, state_estimator_lcmt
+from lcm_types.channels import APPLIED_COMMAND, COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR, TWIN_CONTROL, TWIN_STATUS
 from sim_twin import kinematics, robot
 from sim_twin.embodiment import Embodiment
 from sim_twin.server import TwinServer
@@ -62,27 +63,27 @@ def test_server_publishes_robot_messages_and_follows_spi_debug_cmd():
     twin = Twin(Embodiment(0.3, 0.2, 0.25))
     server = TwinServer(twin, lc)
     got: dict[str, list] = {}
-    for channel in ("leg_control_data", "state_estimator", "microstrain", "leg_control_command"):
+    for channel in (LEG_DATA, STATE_ESTIMATOR, IMU, APPLIED_COMMAND):
         lc.subscribe(channel, lambda ch, data: got.setdefault(ch, []).append(data))
     cmd = leg_control_command_lcmt()
     cmd.q_des = robot.DEFAULT_POSE.tolist()
     cmd.kp_joint, cmd.kd_joint = KP.tolist(), KD.tolist()
     cmd.tau_ff = [5.0] * 12  # ignored by the stock spi_debug_cmd path
-    lc.publish("spi_debug_cmd", cmd.encode())
+    lc.publish(COMMAND, cmd.encode())
     server.advance(1.0)
     lc.handle_timeout(0)
-    assert 495 <= len(got["leg_control_data"]) <= 505 and 995 <= len(got["microstrain"]) <= 1005
-    data = leg_control_data_lcmt.decode(got["leg_control_data"][-1])
+    assert 495 <= len(got[LEG_DATA]) <= 505 and 995 <= len(got[IMU]) <= 1005
+    data = leg_control_data_lcmt.decode(got[LEG_DATA][-1])
     p = kinematics.foot_position(np.array(data.q), twin.embodiment.shanks).reshape(12)
     np.testing.assert_allclose(data.p, p, atol=1e-5)
-    applied = leg_control_command_lcmt.decode(got["leg_control_command"][-1])
+    applied = leg_control_command_lcmt.decode(got[APPLIED_COMMAND][-1])
     assert list(applied.tau_ff) == [0.0] * 12 and list(applied.kp_joint) == KP.tolist()
-    est = state_estimator_lcmt.decode(got["state_estimator"][-1])
+    est = state_estimator_lcmt.decode(got[STATE_ESTIMATOR][-1])
     assert est.p[2] > 0.2 and abs(est.rpy[0]) < 0.1
-    imu = microstrain_lcmt.decode(got["microstrain"][-1])
+    imu = microstrain_lcmt.decode(got[IMU][-1])
     assert imu.acc[2] == pytest.approx(9.81, abs=0.5)  # at rest the accelerometer reads +g
     assert not twin.fallen()
-    lc.publish("spi_debug_cmd", b"garbage")
+    lc.publish(COMMAND, b"garbage")
     server.advance(0.01)
     assert server.stats.bad_commands == 1
     server.close()
@@ -107,24 +108,24 @@ def test_twin_control_messages_reset_pause_step_reshape_push_terrain_shutdown():
     hold(twin)
     server.advance(0.2)
     vx = twin.data.qvel[0]
-    lc.publish("eat_twin_control", control(TwinControl.PUSH, push_velocity=[1.0, 0.0, 0.0]))
+    lc.publish(TWIN_CONTROL, control(TwinControl.PUSH, push_velocity=[1.0, 0.0, 0.0]))
     server.poll()
     assert twin.data.qvel[0] == pytest.approx(vx + 1.0)
-    lc.publish("eat_twin_control", control(TwinControl.RESET))
+    lc.publish(TWIN_CONTROL, control(TwinControl.RESET))
     server.poll()
     assert twin.time == 0.0 and not twin.command.enabled
-    lc.publish("eat_twin_control", control(TwinControl.PAUSE))
-    lc.publish("eat_twin_control", control(TwinControl.STEP, n_steps=40))
+    lc.publish(TWIN_CONTROL, control(TwinControl.PAUSE))
+    lc.publish(TWIN_CONTROL, control(TwinControl.STEP, n_steps=40))
     server.poll()
     assert server.paused and twin.physics_steps == 40
-    lc.publish("eat_twin_control", control(TwinControl.SET_EMBODIMENT, embodiment=[0.35, 0.2, 0.25]))
+    lc.publish(TWIN_CONTROL, control(TwinControl.SET_EMBODIMENT, embodiment=[0.35, 0.2, 0.25]))
     server.poll()
     assert twin.embodiment == Embodiment(0.35, 0.2, 0.25)
-    lc.publish("eat_twin_control", control(TwinControl.SET_TERRAIN, terrain=1, step_height=0.1,
+    lc.publish(TWIN_CONTROL, control(TwinControl.SET_TERRAIN, terrain=1, step_height=0.1,
                                            step_distance=0.6, friction=0.9))
     server.poll()
     assert twin.terrain.kind == "step" and twin.terrain.step_distance == pytest.approx(0.6)
-    lc.publish("eat_twin_control", control(TwinControl.SHUTDOWN))
+    lc.publish(TWIN_CONTROL, control(TwinControl.SHUTDOWN))
     server.run(seconds=10.0, pacing="free")  # returns at once on the shutdown message
     assert server.shutdown and twin.time < 1.0
     server.close()
@@ -143,9 +144,9 @@ def test_lockstep_waits_for_the_controller_each_period():
         cmd = leg_control_command_lcmt()
         cmd.q_des = robot.DEFAULT_POSE.tolist()
         cmd.kp_joint, cmd.kd_joint = KP.tolist(), KD.tolist()
-        lc_twin.publish("spi_debug_cmd", cmd.encode())  # the controller's answer
+        lc_twin.publish(COMMAND, cmd.encode())  # the controller's answer
 
-    lc_twin.subscribe("eat_twin_status", on_status)
+    lc_twin.subscribe(TWIN_STATUS, on_status)
     server.run(seconds=0.2, pacing="lockstep", lockstep_timeout=1.0)
     assert server.stats.commands >= 10 and not server.twin.fallen()
     assert any(abs(t - 0.02 * k) < 1e-9 for t in turns for k in range(1, 10))
@@ -157,8 +158,8 @@ def test_invalid_twin_control_is_refused_and_the_server_keeps_running():
 
     lc = lcm.LCM("memq://")
     server = TwinServer(Twin(), lc)
-    lc.publish("eat_twin_control", control(TwinControl.SET_EMBODIMENT, embodiment=[0.9, 0.2, 0.2]))
-    lc.publish("eat_twin_control", b"\x00" * 10)
+    lc.publish(TWIN_CONTROL, control(TwinControl.SET_EMBODIMENT, embodiment=[0.9, 0.2, 0.2]))
+    lc.publish(TWIN_CONTROL, b"\x00" * 10)
     server.poll()
     assert server.stats.bad_commands == 2 and "physical range" in server.last_error
     server.advance(0.01)
@@ -175,7 +176,7 @@ def test_every_1khz_imu_sample_is_published_including_the_read_back_mid_tick_one
     lc = lcm.LCM("memq://")
     server = TwinServer(Twin(), lc)
     samples: list[np.ndarray] = []
-    lc.subscribe("microstrain", lambda ch, data: samples.append(np.array(microstrain_lcmt.decode(data).omega)))
+    lc.subscribe(IMU, lambda ch, data: samples.append(np.array(microstrain_lcmt.decode(data).omega)))
     hold(server.twin)
     reference = Twin()
     hold(reference)

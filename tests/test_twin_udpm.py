@@ -14,15 +14,16 @@ import numpy as np
 import pytest
 
 from lcm_types import leg_control_command_lcmt, leg_control_data_lcmt, state_estimator_lcmt
+from lcm_types.channels import APPLIED_COMMAND, COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR
 from sim_twin import kinematics, robot
 from sim_twin.embodiment import STOCK
 
 pytestmark = pytest.mark.netns
 
 # Cheetah-Software's definitions as published (protocol sheet sections 2-3), not our classes:
-FINGERPRINTS = {"leg_control_data": 0x4FA4EEB480FBD94F, "state_estimator": 0x86530874C8755CB7,
-                "microstrain": 0xE21531EA1392FAAA, "leg_control_command": 0x277F792B531376CF}
-SIZES = {"leg_control_data": 248, "state_estimator": 96, "microstrain": 76, "leg_control_command": 488}
+FINGERPRINTS = {LEG_DATA: 0x4FA4EEB480FBD94F, STATE_ESTIMATOR: 0x86530874C8755CB7,
+                IMU: 0xE21531EA1392FAAA, APPLIED_COMMAND: 0x277F792B531376CF}
+SIZES = {LEG_DATA: 248, STATE_ESTIMATOR: 96, IMU: 76, APPLIED_COMMAND: 488}
 
 
 def start_twin(*args: str) -> subprocess.Popen:
@@ -42,14 +43,14 @@ class Listener:
         self.lc = lcm.LCM(url)
         self.data: list = []
         self.state: list = []
-        self.lc.subscribe("leg_control_data", lambda c, d: self.data.append(leg_control_data_lcmt.decode(d)))
-        self.lc.subscribe("state_estimator", lambda c, d: self.state.append(state_estimator_lcmt.decode(d)))
+        self.lc.subscribe(LEG_DATA, lambda c, d: self.data.append(leg_control_data_lcmt.decode(d)))
+        self.lc.subscribe(STATE_ESTIMATOR, lambda c, d: self.state.append(state_estimator_lcmt.decode(d)))
 
     def drive(self, seconds: float, command: bytes, proc: subprocess.Popen) -> None:
         """Publish ``command`` at 50 Hz for ``seconds`` while collecting state."""
         end = time.monotonic() + seconds
         while time.monotonic() < end and proc.poll() is None:
-            self.lc.publish("spi_debug_cmd", command)
+            self.lc.publish(COMMAND, command)
             t_next = time.monotonic() + 0.02
             while (remaining := t_next - time.monotonic()) > 0:
                 self.lc.handle_timeout(max(1, int(remaining * 1000)))
@@ -97,7 +98,7 @@ def decode_with_sheet(channel: str, data: bytes) -> tuple:
     """Decode by Cheetah-Software's published layout: fingerprint, then big-endian fields."""
     (fp,) = struct.unpack(">Q", data[:8])
     assert fp == FINGERPRINTS[channel] and len(data) == SIZES[channel]
-    if channel == "microstrain":
+    if channel == IMU:
         return struct.unpack(">13f2q", data[8:])
     return struct.unpack(f">{(len(data) - 8) // 4}f", data[8:])
 
@@ -141,5 +142,5 @@ def test_acceptance_command_publishes_state_an_independent_listener_decodes(netn
             assert np.all(np.isfinite(fields))
             counts[event.channel] = counts.get(event.channel, 0) + 1
     # 3 simulated seconds at the robot's rates (the logger may miss a few at start-up)
-    assert counts["leg_control_data"] >= 1400 and counts["state_estimator"] >= 1400, counts
-    assert counts["microstrain"] >= 2800 and counts["leg_control_command"] >= 1400, counts
+    assert counts[LEG_DATA] >= 1400 and counts[STATE_ESTIMATOR] >= 1400, counts
+    assert counts[IMU] >= 2800 and counts[APPLIED_COMMAND] >= 1400, counts

@@ -33,6 +33,7 @@ from eat_deploy.evolve.session import Session, SessionConfig
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.replay.reader import scan_log
 from lcm_types import eat_twin_control_t
+from lcm_types.channels import COMMAND, TWIN_CONTROL
 from lcm_types.fast import decode_leg_control_command
 from sim_twin.server import TwinControl
 
@@ -67,7 +68,7 @@ def _reset() -> None:
     ground."""
     m = eat_twin_control_t()
     m.command = TwinControl.RESET
-    lcm.LCM(URL).publish("eat_twin_control", m.encode())
+    lcm.LCM(URL).publish(TWIN_CONTROL, m.encode())
     time.sleep(0.3)
 
 
@@ -179,7 +180,7 @@ def _check_the_stop(w: Wizard, wire: Wire, t_signal: float) -> None:
     damped last, by its log (send times) and on the wire; the wizard journalled the open trial, which a resume
     returns to."""
     sent = [(e.timestamp / 1e6, float(decode_leg_control_command(e.data)["kp_joint"].max()))
-            for e in scan_log(w.session / "trials" / "001" / "run-1.lcm").events if e.channel == "spi_debug_cmd"]
+            for e in scan_log(w.session / "trials" / "001" / "run-1.lcm").events if e.channel == COMMAND]
     assert sum(kp == safety.POLICY_KP for t, kp in sent if t < t_signal) >= 10  # walking
     after = [kp for t, kp in sent if t > t_signal + 0.1]
     assert after and safety.POLICY_KP not in after, "a walking command after the interrupt"
@@ -230,7 +231,7 @@ def _set_twin_shape(shape) -> None:
         m = eat_twin_control_t()
         m.command = code
         m.embodiment = [float(v) for v in shape]
-        lc.publish("eat_twin_control", m.encode())
+        lc.publish(TWIN_CONTROL, m.encode())
         time.sleep(0.3)
 
 
@@ -279,6 +280,6 @@ def test_eat_is_driven_on_a_suggestion_with_a_015_m_tibia(twin, tmp_path):
     assert isinstance(run["distance_m"], float) and run["distance_m"] > 0.0 and t["result_m"] == 0.4
     log = w.session / "trials" / "001" / Path(run["log"]).name
     sent = [decode_leg_control_command(e.data)["kp_joint"].max() for e in scan_log(log).events
-            if e.channel == "spi_debug_cmd"]
+            if e.channel == COMMAND]
     assert sum(kp == safety.POLICY_KP for kp in sent) >= 50  # the policy's commands, in the trial's own log
     assert sum(kp == safety.POLICY_KP for kp in wire.kp()) >= 50  # and on the robot's side of the wire

@@ -12,16 +12,17 @@ import time
 import lcm
 import numpy as np
 
+from lcm_types.channels import COMMAND, LEG_DATA, STATE_ESTIMATOR
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
 
-DECODERS = {"spi_debug_cmd": decode_leg_control_command, "leg_control_data": decode_leg_control_data,
-            "state_estimator": decode_state_estimator}
+DECODERS = {COMMAND: decode_leg_control_command, LEG_DATA: decode_leg_control_data,
+            STATE_ESTIMATOR: decode_state_estimator}
 
 
 class Wire:
     """(arrival time, channel, decoded message) of every message on ``channels``."""
 
-    def __init__(self, url: str, channels=("spi_debug_cmd",)) -> None:
+    def __init__(self, url: str, channels=(COMMAND,)) -> None:
         self.lc = lcm.LCM(url)
         self.events: list[tuple[float, str, dict]] = []
         self.lock = threading.Lock()
@@ -50,7 +51,7 @@ class Wire:
 
     def kp(self) -> list[float]:
         """The largest kp of each ``spi_debug_cmd`` heard, in order."""
-        return [float(np.max(m["kp_joint"])) for _, m in self.of("spi_debug_cmd")]
+        return [float(np.max(m["kp_joint"])) for _, m in self.of(COMMAND)]
 
     def wait_for(self, predicate, timeout: float, proc=None) -> None:
         """Until ``predicate()`` holds (an AssertionError after ``timeout`` s, or when ``proc`` exits first)."""

@@ -22,6 +22,7 @@ from eat_deploy.cli_common import AllowNetwork, Json, LcmUrl
 from eat_deploy.errors import UserError
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.paths import check_text, check_writable
+from lcm_types.channels import OWN_ESTIMATE
 
 
 def replay(
@@ -328,10 +329,10 @@ def _print_estimate(out: dict) -> None:
             s = out[k]
             print(f"{k:4} " + " ".join(f"{v:>9.4f}" if v is not None else f"{'-':>9}"
                                         for v in (s["mean"], s["rms"], s["p99_abs"])))
-    own = out["eat_estimate"]
+    own = out[OWN_ESTIMATE]
     if own["compared"]:
         state = "equal" if own["equal"] else "DIFFERS"
-        print(f"eat_estimate: {own['compared']} logged estimates, max |recomputed - logged| "
+        print(f"{OWN_ESTIMATE}: {own['compared']} logged estimates, max |recomputed - logged| "
               f"{own['max_abs_diff']:.3g} ({state}, float32)")
         if not own["equal"]:
             print("warning: the recomputation differs from the logged eat_estimate: a log from another version of "

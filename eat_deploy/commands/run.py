@@ -86,7 +86,6 @@ def run(
     from calibration.joints import OffsetError, describe, load_offsets
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
     from eat_deploy.control.dashboard import Dashboard
-    from eat_deploy.control.guard_link import RUN_COMMAND
     from eat_deploy.control.log_failure import log_outcome, watch_log
     from eat_deploy.control.report import print_summary
     from eat_deploy.control.runners import run_lockstep, run_realtime
@@ -97,10 +96,10 @@ def run(
         trained_shape_warning,
     )
     from eat_deploy.control.shutdown import emergency_damping, interrupt_to
-    from eat_deploy.control.state import COMMAND, OWN_ESTIMATE
-    from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
+    from eat_deploy.control.telemetry import LcmRecorder
     from eat_deploy.lcm_url import open_lcm
     from eat_deploy.realtime import refused_priority_line, set_realtime_priority
+    from lcm_types.channels import COMMAND, OWN_ESTIMATE, RUN_COMMAND, TELEMETRY
     from sim_twin.lcm_net import PublisherWatch
 
     if seconds is not None and seconds <= 0:
@@ -136,7 +135,7 @@ def run(
 
         live = start_live(foxglove_port, e, foxglove_host, name="eat-deploy run")
     lc, url = open_lcm(lcm_url)
-    own = (COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL, OWN_ESTIMATE)  # recorded when sent, not again on loop-back
+    own = (COMMAND, RUN_COMMAND, TELEMETRY, OWN_ESTIMATE)  # recorded when sent, not again on loop-back
     recorder = LcmRecorder(log, lc, own_channels=own) if log else None
     config = ControllerConfig(
         seconds=seconds, auto_go=yes, wait_timeout=wait_timeout, allow_extrapolation=allow_extrapolation,

@@ -36,8 +36,8 @@ import numpy as np
 from eat_deploy.control.controller import Controller, ControllerConfig
 from eat_deploy.control.modes import Mode
 from eat_deploy.control.runners import run_realtime
-from eat_deploy.control.state import COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from eat_deploy.realtime import set_realtime_priority
+from lcm_types.channels import COMMAND, IMU, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from sim_twin import lcm_io
 from sim_twin.embodiment import STOCK, Embodiment
 

@@ -47,7 +47,7 @@ import numpy as np
 from calibration.joints import command_offsets
 from eat_deploy.control import policy_step, safety
 from eat_deploy.control.endings import Endings
-from eat_deploy.control.guard_link import RUN_COMMAND, GuardLink
+from eat_deploy.control.guard_link import GuardLink
 from eat_deploy.control.modes import Mode
 from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
@@ -55,13 +55,14 @@ from eat_deploy.control.policy_step import ObsSpec
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.shutdown import interrupted_by
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
-from eat_deploy.control.state import COMMAND, GAMEPAD, IMU, LEG_DATA, OWN_ESTIMATE, StateStore
+from eat_deploy.control.state import StateStore
 from eat_deploy.control.steering import STALE_S as STICKS_STALE_S
 from eat_deploy.control.steering import Steering
 from eat_deploy.control.summary import EventRecord, Stats, run_summary
-from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder, Telemetry
+from eat_deploy.control.telemetry import LcmRecorder, Telemetry
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.policy.base import PolicyError
+from lcm_types.channels import COMMAND, GAMEPAD, IMU, LEG_DATA, OWN_ESTIMATE, RUN_COMMAND
 from lcm_types.fast import encode_leg_control_command, encode_state_estimator
 from sim_twin import robot
 from sim_twin.embodiment import Embodiment
@@ -665,5 +666,4 @@ __all__ = [
     "ExitCode",
     "LockstepClock",
     "Mode",
-    "TELEMETRY_CHANNEL",
 ]

@@ -14,12 +14,12 @@ from __future__ import annotations
 import numpy as np
 
 from eat_deploy.control import safety
-from eat_deploy.control.guard_link import LAST_COMMAND_MODE
 from eat_deploy.control.modes import EVENT_EXIT, Mode
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.soft_stop import SoftStop
 from eat_deploy.control.summary import EventRecord
 from eat_deploy.exit_codes import ExitCode
+from lcm_types.channels import LAST_COMMAND_MODE
 
 
 class Endings:

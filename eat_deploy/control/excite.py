@@ -46,8 +46,9 @@ from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.shutdown import interrupted_by
 from eat_deploy.control.soft_stop import SoftStop, min_jerk
-from eat_deploy.control.state import COMMAND, LEG_DATA, StateStore
+from eat_deploy.control.state import StateStore
 from eat_deploy.exit_codes import ExitCode
+from lcm_types.channels import COMMAND, LEG_DATA
 from lcm_types.fast import encode_leg_control_command
 from sim_twin import lcm_io, robot
 

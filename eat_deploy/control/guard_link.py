@@ -16,15 +16,12 @@ from dataclasses import dataclass
 import lcm
 import numpy as np
 
-from eat_deploy.guard.guard import RUN_COMMAND, STATUS
-from eat_deploy.guard.modes import Mode as GuardMode
-from eat_deploy.guard.modes import Reason
 from lcm_types import eat_guard_status_t, eat_run_cmd_t
+from lcm_types.channels import GUARD_STATUS, RUN_COMMAND, GuardMode
+from lcm_types.channels import GuardReason as Reason
 
 #: the guard's status is gone after this [s] (it publishes at 10 Hz): the guard died or the link broke
 STATUS_STALE_S = 0.5
-#: ``eat_run_cmd_t.mode`` of a sender's last command (the guard's SENDER_STOPPED)
-LAST_COMMAND_MODE = 5
 
 
 @dataclass
@@ -44,7 +41,7 @@ class GuardLink:
         self.status: GuardStatus | None = None
         self.sequence = 0
         self.malformed = 0
-        self._sub = lc.subscribe(STATUS, self._on_status)
+        self._sub = lc.subscribe(GUARD_STATUS, self._on_status)
 
     def close(self) -> None:
         if self._sub is not None:
@@ -80,7 +77,7 @@ class GuardLink:
         """Why ``run`` cannot start under the guard now (None: it waits for a sender)."""
         st = self.status
         if st is None:
-            return f"no guard status ({STATUS}) yet"
+            return f"no guard status ({GUARD_STATUS}) yet"
         if st.mode == GuardMode.STARTING:
             return "the guard is still starting"
         if st.mode == GuardMode.FORWARDING:
@@ -93,8 +90,8 @@ class GuardLink:
         """The one-line refusal after ``waited`` seconds without a ready guard."""
         why = self.not_ready()
         if self.status is None:
-            return (f"no guard: no {STATUS} within {waited:g} s; start `eat-deploy guard` on the robot's computer, "
-                    "or pass --no-guard (twin rehearsals only)")
+            return (f"no guard: no {GUARD_STATUS} within {waited:g} s; start `eat-deploy guard` on the robot's "
+                    "computer, or pass --no-guard (twin rehearsals only)")
         return f"refusing to start: {why}"
 
     def takeover(self) -> str | None:
@@ -108,4 +105,4 @@ class GuardLink:
         return self.status is None or now - self.status.received_at > STATUS_STALE_S
 
 
-__all__ = ["GuardLink", "GuardStatus", "LAST_COMMAND_MODE", "RUN_COMMAND", "STATUS_STALE_S"]
+__all__ = ["GuardLink", "GuardStatus", "STATUS_STALE_S"]

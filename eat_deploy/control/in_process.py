@@ -31,10 +31,9 @@ def build_in_process(
     import lcm
 
     from eat_deploy.control.controller import Controller, ControllerConfig, LockstepClock
-    from eat_deploy.control.guard_link import RUN_COMMAND
     from eat_deploy.control.runners import InProcessLoop
-    from eat_deploy.control.state import COMMAND, OWN_ESTIMATE
-    from eat_deploy.control.telemetry import TELEMETRY_CHANNEL, LcmRecorder
+    from eat_deploy.control.telemetry import LcmRecorder
+    from lcm_types.channels import COMMAND, OWN_ESTIMATE, RUN_COMMAND, TELEMETRY
     from sim_twin.server import TwinServer
     from sim_twin.terrain import Terrain
     from sim_twin.twin import TWIN_DT, Twin
@@ -44,7 +43,7 @@ def build_in_process(
         twin = Twin(embodiment, Terrain(terrain), dt=TWIN_DT, seed=seed)
     server = TwinServer(twin, lc)
     # what this process sends is recorded when sent, not again when memq loops it back
-    own = (COMMAND, RUN_COMMAND, TELEMETRY_CHANNEL, OWN_ESTIMATE)
+    own = (COMMAND, RUN_COMMAND, TELEMETRY, OWN_ESTIMATE)
     recorder = LcmRecorder(log, lc, own_channels=own) if log else None
     config = ControllerConfig(
         **{"seconds": seconds, "auto_go": True, "inference_limit_s": None, **(config_overrides or {})}

@@ -2,22 +2,9 @@
 
 from __future__ import annotations
 
-import enum
-
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.exit_codes import ExitCode
-
-
-class Mode(enum.IntEnum):
-    """``eat_telemetry_t.mode``."""
-
-    WAITING = 0
-    STANDING_UP = 1
-    READY = 2
-    POLICY = 3
-    DAMPING = 4
-    STOPPED = 5
-
+from lcm_types.channels import RunMode as Mode
 
 #: the exit code of a trip on each event (others: ERROR)
 EVENT_EXIT = {

@@ -25,7 +25,7 @@ import lcm
 from eat_deploy.control import safety
 from eat_deploy.control.controller import Controller, LockstepClock, Mode
 from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
+from lcm_types.channels import LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from sim_twin import lcm_io
 
 #: phase lock: aim to step this long after the newest state arrived, moving at most SLEW per step

@@ -46,11 +46,11 @@ hyper-extended target is clamped here).
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass
 
 import numpy as np
 
+from lcm_types.channels import SafetyEvent
 from sim_twin import robot
 from sim_twin.embodiment import RANGE_TOL, Embodiment, EmbodimentBox
 
@@ -68,27 +68,6 @@ INFERENCE_LIMIT_S = 0.050
 #: gains while standing up, holding the stand and running the policy (Cheetah-Software's stand-up)
 POLICY_KP = robot.POLICY_KP
 POLICY_KD = robot.POLICY_KD
-
-
-class SafetyEvent(enum.IntEnum):
-    """The ``eat_telemetry_t.safety_event`` codes (lcm_types/lcm/eat_telemetry_t.lcm)."""
-
-    NONE = 0
-    STALE_STATE = 1
-    TILT = 2
-    JOINT_POSITION_LIMIT = 3
-    JOINT_VELOCITY_LIMIT = 4
-    NON_FINITE = 5
-    TARGET_STEP_LIMIT = 6
-    INFERENCE_OVERRUN = 7
-    OPERATOR_STOP = 8
-    SEQUENCE_ERROR = 9
-    DISTANCE_LIMIT = 10
-    STALE_IMU = 11
-
-    @property
-    def label(self) -> str:
-        return self.name.lower().replace("_", " ")
 
 
 @dataclass(frozen=True)

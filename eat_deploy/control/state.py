@@ -29,19 +29,11 @@ import numpy as np
 from calibration.joints import apply_offsets
 from eat_deploy.control.steering import Sticks
 from lcm_types import eat_twin_status_t, gamepad_lcmt
+from lcm_types.channels import GAMEPAD, IMU, LEG_DATA, STATE_ESTIMATOR, TWIN_STATUS
 from lcm_types.fast import decode_leg_control_data, decode_microstrain, decode_state_estimator
 from sim_twin.own_estimator import StreamEstimate, imu_sample
 
-#: channels (docs/protocol.md); the gamepad is the Cheetah-Software ``interface`` channel
-LEG_DATA = "leg_control_data"
-STATE_ESTIMATOR = "state_estimator"
-IMU = "microstrain"
-GAMEPAD = "interface"
-TWIN_STATUS = "eat_twin_status"
-COMMAND = "spi_debug_cmd"
-TELEMETRY = "eat_telemetry"
-#: run's own velocity estimate (state_estimator_lcmt), published with each command for logs and viewers
-OWN_ESTIMATE = "eat_estimate"
+#: the channels the store keeps (names: :mod:`lcm_types.channels`)
 SUBSCRIBED = (LEG_DATA, STATE_ESTIMATOR, IMU, GAMEPAD, TWIN_STATUS)
 
 

@@ -21,8 +21,7 @@ import lcm
 import numpy as np
 
 from lcm_types import eat_telemetry_t
-
-TELEMETRY_CHANNEL = "eat_telemetry"
+from lcm_types.channels import TELEMETRY
 
 
 def now_us() -> int:
@@ -133,7 +132,7 @@ class Telemetry:
         m.embodiment = self.embodiment
         m.policy = self.policy
         m.distance_m = float(distance_m)
-        self.publish(TELEMETRY_CHANNEL, m.encode())
+        self.publish(TELEMETRY, m.encode())
         self.sequence += 1
         return m
 

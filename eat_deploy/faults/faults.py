@@ -15,12 +15,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from eat_deploy.control.guard_link import RUN_COMMAND
 from eat_deploy.exit_codes import ExitCode
 from eat_deploy.faults import stack
 from eat_deploy.faults.inject import GamepadStream, Impersonator, nan_target, skipped_sequence, target_out_of_limits
 from eat_deploy.faults.wire import Wire
 from lcm_types import eat_run_cmd_t
+from lcm_types.channels import RUN_COMMAND
 
 #: how long ``run`` is frozen in the SIGSTOP fault [s]
 SIGSTOP_S = 0.2

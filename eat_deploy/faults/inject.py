@@ -23,16 +23,13 @@ from collections.abc import Callable
 import lcm
 
 from eat_deploy.control import safety
-from eat_deploy.control.guard_link import RUN_COMMAND
-from eat_deploy.control.state import GAMEPAD
 from eat_deploy.faults.stack import fifo_thread
 from eat_deploy.faults.wire import Wire
 from lcm_types import eat_run_cmd_t, gamepad_lcmt
+from lcm_types.channels import GAMEPAD, RUN_COMMAND, RunMode
 
 #: rate of the scripted gamepad [Hz] (Cheetah's GUI sends about 60 Hz; the guard's limit is 50 ms)
 GAMEPAD_HZ = 100.0
-#: ``eat_run_cmd_t.mode`` of a policy command (the eat_telemetry_t code)
-POLICY_MODE = 3
 
 
 class GamepadStream:
@@ -114,7 +111,7 @@ class Impersonator:
         self.wire.on_run_command = self._on_run_command
 
     def _on_run_command(self, t: float, m: eat_run_cmd_t) -> None:
-        if m.mode != POLICY_MODE or self.done.is_set():
+        if m.mode != RunMode.POLICY or self.done.is_set():
             return
         self.wire.on_run_command = None
         os.kill(self.run_pid, signal.SIGSTOP)

@@ -27,8 +27,8 @@ from collections.abc import Callable
 
 import lcm
 
-from eat_deploy.control.state import LEG_DATA
 from eat_deploy.realtime import set_realtime_priority
+from lcm_types.channels import LEG_DATA
 from sim_twin import lcm_io
 from sim_twin.lcm_net import LcmUrl, network_refusal
 

@@ -32,16 +32,14 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 
 from eat_deploy.control import soft_stop
-from eat_deploy.control.guard_link import RUN_COMMAND
-from eat_deploy.control.state import COMMAND, TWIN_STATUS
 from eat_deploy.faults import stack
 from eat_deploy.faults.faults import FAULTS, Fault, Injected, Trial, TrialError
-from eat_deploy.faults.inject import POLICY_MODE, GamepadStream
+from eat_deploy.faults.inject import GamepadStream
 from eat_deploy.faults.wire import Wire, is_damping, is_policy_command, is_stop_command
-from eat_deploy.guard.guard import STATUS as GUARD_STATUS
 from eat_deploy.guard.modes import Mode as GuardMode
 from eat_deploy.guard.modes import Reason
 from lcm_types import eat_twin_control_t
+from lcm_types.channels import COMMAND, GUARD_STATUS, RUN_COMMAND, TWIN_CONTROL, TWIN_STATUS, RunMode
 
 #: the acceptance limit: fault -> first soft-stop or damping command on spi_debug_cmd [ms]
 MAX_TAKEOVER_MS = 60.0
@@ -130,7 +128,7 @@ class Session:
 
     def _reset_twin(self, timeout: float = 2.0) -> bool:
         """Reset the running twin; True once its status shows the reset (its physics step count restarts)."""
-        from sim_twin.server import CHANNELS, TwinControl
+        from sim_twin.server import TwinControl
 
         before = self.wire.of(TWIN_STATUS)
         steps = before[-1][1].physics_step if before else None
@@ -138,7 +136,7 @@ class Session:
         msg = eat_twin_control_t()
         msg.timestamp_us = time.time_ns() // 1000
         msg.command = TwinControl.RESET
-        self.wire.lc.publish(CHANNELS["control"], msg.encode())
+        self.wire.lc.publish(TWIN_CONTROL, msg.encode())
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if any(steps is None or m.physics_step < steps for _, m in self.wire.of(TWIN_STATUS, mark)):
@@ -243,7 +241,7 @@ def run_trial(session: Session, fault: Fault, index: int, then: Fault | None = N
 def _walk(trial: Trial, steps: int) -> None:
     """Until ``run`` has sent ``steps`` policy commands; TrialError if it or the guard ends first."""
     end = time.monotonic() + START_TIMEOUT_S
-    walking = lambda m: m.mode == POLICY_MODE  # noqa: E731
+    walking = lambda m: m.mode == RunMode.POLICY  # noqa: E731
     while trial.wire.count(RUN_COMMAND, trial.mark, walking) < steps:
         for name, proc in (("run", trial.run), ("guard", trial.guard)):
             if proc.poll() is not None:

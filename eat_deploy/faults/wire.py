@@ -16,11 +16,9 @@ import lcm
 import numpy as np
 
 from eat_deploy.control import safety
-from eat_deploy.control.guard_link import RUN_COMMAND
-from eat_deploy.control.guard_link import STATUS as GUARD_STATUS
-from eat_deploy.control.state import COMMAND, TWIN_STATUS
 from eat_deploy.faults.stack import fifo_thread
 from lcm_types import eat_guard_status_t, eat_run_cmd_t, eat_twin_status_t
+from lcm_types.channels import COMMAND, GUARD_STATUS, RUN_COMMAND, TWIN_STATUS
 from lcm_types.fast import decode_leg_control_command
 from sim_twin import lcm_io
 

@@ -35,23 +35,21 @@ from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
 from eat_deploy.control.shutdown import interrupted_by
 from eat_deploy.control.soft_stop import SoftStop
-from eat_deploy.control.state import COMMAND, GAMEPAD, LEG_DATA, STATE_ESTIMATOR, StateStore
+from eat_deploy.control.state import StateStore
 from eat_deploy.exit_codes import ExitCode
+from eat_deploy.guard import modes
 from eat_deploy.guard.modes import Mode, Reason
 from lcm_types import eat_guard_status_t, eat_run_cmd_t
+from lcm_types.channels import COMMAND, GAMEPAD, GUARD_STATUS, LAST_COMMAND_MODE, LEG_DATA, RUN_COMMAND, STATE_ESTIMATOR
 from lcm_types.fast import decode_leg_control_data, decode_state_estimator, encode_leg_control_command
 from sim_twin import robot
 
-RUN_COMMAND = "eat_run_cmd"
-STATUS = "eat_guard_status"
 PERIOD_S = 0.02
 #: listen this long for another spi_debug_cmd sender before sending anything (5 periods of a 50 Hz one)
 START_LISTEN_S = 0.1
 STATUS_PERIOD_S = 0.1
 #: damping sent after an end request, once the soft stop is done, before the guard exits
 END_DAMPING_S = 0.2
-#: eat_run_cmd_t.mode of a sender's last command (eat_telemetry_t's "stopped")
-SENDER_STOPPED = 5
 _ZERO12 = np.zeros(robot.NUM_JOINTS)
 
 
@@ -171,7 +169,7 @@ class Guard:
                 self._refuse(f"no fresh state ({LEG_DATA} + {STATE_ESTIMATOR}) in {waited:.1f} s: is the robot's "
                              "SPI controller running?")
             else:
-                self._finish(reason.exit_code, f"ended before anything was sent ({reason.label})")
+                self._finish(modes.exit_code(reason), f"ended before anything was sent ({reason.label})")
         elif self.mode == Mode.FORWARDING:
             self._take_over(reason, "the guard is ending" if reason == Reason.END else self._interrupt_reason,
                             now, now)
@@ -236,7 +234,7 @@ class Guard:
         self._q_prev, self._kp_prev = q_out, kp
         self._sequence = self.last_sequence = int(m.sequence)
         self._last_command_at = now
-        if m.mode == SENDER_STOPPED:  # the sender's clean end: damping continues, the next sender may start
+        if m.mode == LAST_COMMAND_MODE:  # the sender's clean end: damping continues, the next sender may start
             self._sequence, self._last_command_at = None, None
             self._set_mode(Mode.WAITING, now)
             self._next_publish = now + PERIOD_S
@@ -258,7 +256,7 @@ class Guard:
         limits = safety.check_joint_targets(q_true, active=kp > 0)
         if not limits.ok:
             return Reason.BAD_COMMAND, limits.detail
-        if m.mode == SENDER_STOPPED and np.any(kp > 0):
+        if m.mode == LAST_COMMAND_MODE and np.any(kp > 0):
             return Reason.BAD_COMMAND, "a last command (mode 5) must be damping (kp 0)"
         if self.mode == Mode.WAITING:  # the first command: the robot must be fit to be moved
             hazard = self._hazard(now, starting=True)
@@ -350,7 +348,7 @@ class Guard:
         est = self.state.estimate
         why = None
         fault = self._state_fault
-        if fault is not None and fault[0].damps_at_once:
+        if fault is not None and modes.damps_at_once(fault[0]):
             why = fault[1]
         elif est is not None and not (tilt := safety.check_tilt(est.rpy)).ok:
             why = tilt.detail
@@ -384,7 +382,7 @@ class Guard:
         holding = self.mode == Mode.FORWARDING and bool(np.any(self._kp_prev > 0))
         leg, est = self.state.leg, self.state.estimate
         q = leg.q if leg is not None else None
-        if reason.damps_at_once:
+        if modes.damps_at_once(reason):
             self.stop = SoftStop(q, now, damp_reason=detail)
         else:
             self.stop = SoftStop.begin(q, est.rpy if est is not None else None, now, holding=holding)
@@ -434,7 +432,7 @@ class Guard:
         msg.last_sequence = self.last_sequence
         msg.forwarded = self.forwarded
         msg.rate_limited = self.rate_limited
-        self.lc.publish(STATUS, msg.encode())
+        self.lc.publish(GUARD_STATUS, msg.encode())
         self._next_status = now + STATUS_PERIOD_S
 
     # --- endings ------------------------------------------------------------------------------------
@@ -460,9 +458,9 @@ class Guard:
         """The exit code: once stopped, the one it stopped with; before, the one it would end with now."""
         if self.exit_code is not None:
             return self.exit_code
-        if self.takeover is not None and self.takeover.reason.fault:
-            return self.takeover.reason.exit_code
-        return self._ending.exit_code if self._ending is not None else ExitCode.OK
+        if self.takeover is not None and modes.is_fault(self.takeover.reason):
+            return modes.exit_code(self.takeover.reason)
+        return modes.exit_code(self._ending) if self._ending is not None else ExitCode.OK
 
     def summary(self) -> dict:
         """The ``--json`` object (docs/robot.md, "The guard")."""
@@ -500,4 +498,4 @@ class Guard:
         }
 
 
-__all__ = ["Guard", "GuardConfig", "PERIOD_S", "RUN_COMMAND", "STATUS", "Takeover"]
+__all__ = ["Guard", "GuardConfig", "PERIOD_S", "Takeover"]

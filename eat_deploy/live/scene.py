@@ -34,20 +34,24 @@ from dataclasses import dataclass, field
 import numpy as np
 from foxglove.messages import FrameTransforms, JointStates, Log, LogLevel, Timestamp
 
-from eat_deploy.control.guard_link import RUN_COMMAND
-from eat_deploy.control.guard_link import STATUS as GUARD_STATUS
-from eat_deploy.control.modes import Mode
-from eat_deploy.control.safety import SafetyEvent
-from eat_deploy.control.state import COMMAND, LEG_DATA, STATE_ESTIMATOR, TELEMETRY
-from eat_deploy.guard.modes import Mode as GuardMode
-from eat_deploy.guard.modes import Reason
 from lcm_types import eat_guard_status_t, eat_run_cmd_t, eat_telemetry_t
+from lcm_types.channels import (
+    APPLIED_COMMAND,
+    COMMAND,
+    GUARD_STATUS,
+    LEG_DATA,
+    RUN_COMMAND,
+    STATE_ESTIMATOR,
+    TELEMETRY,
+    GuardMode,
+    SafetyEvent,
+)
+from lcm_types.channels import GuardReason as Reason
+from lcm_types.channels import RunMode as Mode
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
 from sim_twin import robot, urdf
 from sim_twin.embodiment import STOCK, Embodiment
 
-#: the twin's (and robot's) applied command, 500 Hz
-APPLIED_COMMAND = "leg_control_command"
 WORLD = "world"
 JOINT_STATES = "/joint_states"
 JOINT_TARGETS = "/joint_targets"

@@ -24,13 +24,9 @@ import numpy as np
 
 from eat_deploy.replay.reader import Event
 from lcm_types import eat_run_cmd_t, eat_telemetry_t
+from lcm_types.channels import COMMAND, RUN_COMMAND, TELEMETRY, RunMode
 from lcm_types.fast import decode_leg_control_command
 
-COMMAND_CHANNEL = "spi_debug_cmd"
-#: where a guarded ``run`` sends its commands (the guard forwards them on spi_debug_cmd)
-RUN_COMMAND_CHANNEL = "eat_run_cmd"
-TELEMETRY_CHANNEL = "eat_telemetry"
-POLICY_MODE = 3
 DEFAULT_TOLERANCE = 1e-4
 
 
@@ -53,11 +49,11 @@ class PolicyStep:
 
 def command_channel_of(events: list[Event]) -> str:
     """``eat_run_cmd`` when ``run`` talked to a guard (its spi_debug_cmd then holds the guard's copies)."""
-    return RUN_COMMAND_CHANNEL if any(e.channel == RUN_COMMAND_CHANNEL for e in events) else COMMAND_CHANNEL
+    return RUN_COMMAND if any(e.channel == RUN_COMMAND for e in events) else COMMAND
 
 
 def _command_q_des(channel: str, data: bytes) -> np.ndarray:
-    if channel == RUN_COMMAND_CHANNEL:
+    if channel == RUN_COMMAND:
         try:
             return np.asarray(eat_run_cmd_t.decode(data).q_des, dtype=np.float64)
         except Exception as exc:  # noqa: BLE001 - any decoder failure is a damaged message
@@ -66,7 +62,7 @@ def _command_q_des(channel: str, data: bytes) -> np.ndarray:
 
 
 def extract_steps(events: list[Event], command_channel: str | None = None,
-                  telemetry_channel: str = TELEMETRY_CHANNEL) -> tuple[list[PolicyStep], dict]:
+                  telemetry_channel: str = TELEMETRY) -> tuple[list[PolicyStep], dict]:
     """Policy steps in log order, and counts of what could not be used."""
     command_channel = command_channel or command_channel_of(events)
     steps: list[PolicyStep] = []
@@ -91,8 +87,8 @@ def extract_steps(events: list[Event], command_channel: str | None = None,
                 stats["undecodable"] += 1
                 continue
             stats["telemetry"] += 1
-            if m.mode == POLICY_MODE:
-                new_episode = prev_mode != POLICY_MODE
+            if m.mode == RunMode.POLICY:
+                new_episode = prev_mode != RunMode.POLICY
                 if not new_episode and prev_seq is not None and m.sequence != prev_seq + 1:
                     stats["sequence_gaps"] += 1
                 if fresh_cmd and last_cmd is not None:
@@ -123,7 +119,7 @@ def check_policy(events: list[Event], policy=None, tolerance: float = DEFAULT_TO
     steps, stats = extract_steps(events)
     if not steps:
         raise NothingToCompare(
-            f"no policy steps to compare: {stats['telemetry']} telemetry messages on {TELEMETRY_CHANNEL!r} "
+            f"no policy steps to compare: {stats['telemetry']} telemetry messages on {TELEMETRY!r} "
             f"(none in policy mode paired with a command), {stats['commands']} commands on "
             f"{command_channel_of(events)!r}")
     names = sorted({s.policy for s in steps})

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eat_deploy.control.state import IMU, LEG_DATA, OWN_ESTIMATE, STATE_ESTIMATOR, TWIN_STATUS
+from lcm_types.channels import IMU, LEG_DATA, OWN_ESTIMATE, STATE_ESTIMATOR, TWIN_STATUS
 from lcm_types.fast import decode_leg_control_data, decode_microstrain, decode_state_estimator
 from sim_twin.own_estimator import StreamEstimate
 
@@ -124,7 +124,7 @@ def recompute(events, embodiment) -> Recomputation:
         except ValueError:  # a damaged message: skipped, as the controller skips it
             continue
     if not n_leg or not n_imu:
-        missing = " and ".join(w for w, n in (("leg_control_data", n_leg), ("microstrain", n_imu)) if not n)
+        missing = " and ".join(w for w, n in ((LEG_DATA, n_leg), (IMU, n_imu)) if not n)
         raise NothingToCompare(f"the log has no {missing}: the own estimate needs both")
     if not t:
         raise NothingToCompare("no leg_control_data after the first microstrain sample: nothing was estimated")
@@ -233,7 +233,7 @@ def evaluate(events, embodiment) -> tuple[dict, Recomputation, tuple | None]:
         t, est, ref = series
         out["compared"] = len(t)
         out["vx"], out["vy"] = stats(est[:, 0] - ref[:, 0]), stats(est[:, 1] - ref[:, 1])
-    out["eat_estimate"] = {"compared": r.own_compared, "max_abs_diff": r.own_max_abs, "max_rel_diff": r.own_max_rel,
+    out[OWN_ESTIMATE] = {"compared": r.own_compared, "max_abs_diff": r.own_max_abs, "max_rel_diff": r.own_max_rel,
                            "equal": r.own_max_rel <= EQUAL_REL if r.own_compared else None}
     out["contact_share"] = [round(float(v), 4) for v in r.contact.mean(axis=0)]
     out["accepted_share"] = [round(float(v), 4) for v in r.accepted.mean(axis=0)]

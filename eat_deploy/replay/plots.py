@@ -17,6 +17,7 @@ import numpy as np
 
 from eat_deploy.replay.reader import Event
 from lcm_types import eat_telemetry_t
+from lcm_types.channels import APPLIED_COMMAND, COMMAND, LEG_DATA, STATE_ESTIMATOR, TELEMETRY
 from lcm_types.fast import decode_leg_control_command, decode_leg_control_data, decode_state_estimator
 
 LEGS = ("FR", "FL", "HR", "HL")
@@ -51,12 +52,12 @@ def make_plots(events: list[Event], directory: str | Path) -> list[str]:
         return []
     t0 = min(e.timestamp for e in events)
     written: list[str] = []
-    t_q, data = _series(events, "leg_control_data", decode_leg_control_data, t0)
-    t_c, cmds = _series(events, "spi_debug_cmd", decode_leg_control_command, t0)
-    cmd_label = "q_des (spi_debug_cmd)"
+    t_q, data = _series(events, LEG_DATA, decode_leg_control_data, t0)
+    t_c, cmds = _series(events, COMMAND, decode_leg_control_command, t0)
+    cmd_label = f"q_des ({COMMAND})"
     if not cmds:
-        t_c, cmds = _series(events, "leg_control_command", decode_leg_control_command, t0)
-        cmd_label = "q_des (leg_control_command)"
+        t_c, cmds = _series(events, APPLIED_COMMAND, decode_leg_control_command, t0)
+        cmd_label = f"q_des ({APPLIED_COMMAND})"
     q = np.array([d["q"] for d in data]) if data else None
     q_des = np.array([c["q_des"] for c in cmds]) if cmds else None
 
@@ -94,7 +95,7 @@ def make_plots(events: list[Event], directory: str | Path) -> list[str]:
         axes[-1].set_xlabel("time [s]")
         fig.suptitle("estimated joint torque (tau_est: command-derived, unclamped)")
         save(fig, "torque.png")
-    t_e, est = _series(events, "state_estimator", decode_state_estimator, t0)
+    t_e, est = _series(events, STATE_ESTIMATOR, decode_state_estimator, t0)
     if est:
         v = np.array([s["vBody"] for s in est])
         w = np.array([s["omegaBody"] for s in est])
@@ -108,9 +109,9 @@ def make_plots(events: list[Event], directory: str | Path) -> list[str]:
         axes[1].set_xlabel("time [s]")
         for ax in axes:
             ax.grid(alpha=0.3)
-        fig.suptitle("base velocity (state_estimator)")
+        fig.suptitle(f"base velocity ({STATE_ESTIMATOR})")
         save(fig, "base_velocity.png")
-    t_t, tel = _series(events, "eat_telemetry", eat_telemetry_t.decode, t0)
+    t_t, tel = _series(events, TELEMETRY, eat_telemetry_t.decode, t0)
     if tel:
         fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
         if len(t_t) > 1:

@@ -8,9 +8,9 @@ import h5py
 import numpy as np
 import pytest
 
-from eat_deploy.data.collect import collect
 from eat_deploy.data.dataset import DatasetError, open_dataset
 from eat_deploy.errors import UserError
+from eat_deploy.learning.collect import collect
 from eat_deploy.learning.experts.registry import shape_name, write_manifest
 from eat_deploy.policy.expert import export_actor
 from sim_twin.embodiment import Embodiment

@@ -1,4 +1,4 @@
-"""``eat-deploy collect``: options and output of the expert dataset collection (:mod:`eat_deploy.data.collect`)."""
+"""``eat-deploy collect``: options and output of the expert dataset collection (:mod:`eat_deploy.learning.collect`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from eat_deploy.cli_common import DEFAULT_SEED, DEFAULT_THREADS, Json, Seed, Threads
-from eat_deploy.data.collect import DEFAULT_TRAJECTORIES, collect
+from eat_deploy.learning.collect import DEFAULT_TRAJECTORIES, collect
 from eat_deploy.paths import check_writable
 
 

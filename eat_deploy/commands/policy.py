@@ -37,7 +37,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     ) -> None:
         """(Re)write PATH/model.onnx from its hash-checked weights, check it against torch, record its SHA-256."""
         from eat_deploy.control.setup import check_policy_files
-        from eat_deploy.policy.export import export_checkpoint
+        from eat_deploy.policy.sequence import export_checkpoint
 
         folder = check_policy_files(path)
         check_writable(folder / "model.onnx", "ONNX export")

@@ -11,6 +11,8 @@ import signal
 import time
 from contextlib import contextmanager
 
+from eat_deploy.control.modes import Mode
+
 #: what each stopping signal is, in the words of a stop reason
 SIGNAL_WORDS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "hang-up, SIGHUP"}
 
@@ -41,8 +43,6 @@ def interrupt_to(ctrl):
 
 def emergency_damping(ctrl, repeats: int = 5) -> None:
     """After an unexpected error: damping, a few times, before the error is reported."""
-    from eat_deploy.control.controller import Mode
-
     for _ in range(repeats):
         try:
             ctrl._send_damping(ctrl.clock(), 0)

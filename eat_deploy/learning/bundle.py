@@ -36,7 +36,7 @@ def bundle(run: Path, name: str, root: Path | None = None) -> Path:
 
 def _export_onnx_if_missing(dst: Path) -> None:
     from eat_deploy.policy.checkpoint import has_onnx_export
-    from eat_deploy.policy.export import export_checkpoint
+    from eat_deploy.policy.sequence import export_checkpoint
 
     cfg = json.loads((dst / "config.json").read_text())
     if cfg.get("kind") == "expert-mlp" or (dst / "model.onnx").is_file():

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import warnings
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from eat_deploy.policy.base import PolicyError
-from eat_deploy.policy.checkpoint import KINDS, MLP_NAMES, STEP_NAMES, has_onnx_export, require_torch, sha256
+from eat_deploy.policy.checkpoint import MLP_NAMES, STEP_NAMES, sha256
 
 #: an export whose actions differ from torch's by more than this is refused
 EXPORT_TOLERANCE = 1e-5
@@ -115,29 +114,3 @@ def write_onnx(model, kind: str, out_dir: Path, config: dict) -> float:
     tmp.replace(out_dir / "model.onnx")
     config["onnx_sha256"] = sha256(out_dir / "model.onnx")
     return diff
-
-
-def export_checkpoint(path: Path) -> dict:
-    """``eat-deploy policy export``: (re)write a checkpoint's ``model.onnx`` from its verified safetensors."""
-    from eat_deploy.policy.base import resolve
-    from eat_deploy.policy.sequence import load_model, write_config
-
-    path = resolve(path)
-    try:
-        config = json.loads((path / "config.json").read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise PolicyError(f"{path / 'config.json'} is not a readable policy config: {exc}") from None
-    kind = config.get("kind") if isinstance(config, dict) else None
-    if kind not in KINDS:
-        raise PolicyError(f"{path}: kind {kind!r} has nothing to export (only {', '.join(KINDS)} run from "
-                          "model.onnx; the experts run in numpy)")
-    arch = config.get("architecture") if isinstance(config.get("architecture"), dict) else {}
-    if kind in ("eat", "transformer") and not has_onnx_export(kind, arch):
-        raise PolicyError(f"{path}: a windowed {kind} has no one-step update to export (it runs in torch)")
-    require_torch(f"{path}: exporting model.onnx")
-    model = load_model(path, config)
-    old = config.get("onnx_sha256")
-    diff = write_onnx(model, kind, path, config)
-    write_config(path, config)
-    return {"path": str(path), "kind": kind, "onnx_sha256": config["onnx_sha256"], "replaced": old is not None,
-            "unchanged": old == config["onnx_sha256"], "max_abs_diff": diff}

@@ -17,7 +17,7 @@ import numpy as np
 from eat_deploy.policy.base import PolicyError
 from eat_deploy.policy.checkpoint import MLP_NAMES, STEP_NAMES, gpt_config
 from eat_deploy.policy.gpt_config import GPTConfig
-from eat_deploy.policy.learned import LearnedPolicy
+from eat_deploy.policy.learned_policy import LearnedPolicy
 from sim_twin.embodiment import Embodiment
 
 

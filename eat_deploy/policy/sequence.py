@@ -30,17 +30,21 @@ from eat_deploy.policy.checkpoint import (
     embodiment_input,
     gpt_config,
     has_onnx_export,
+    require_torch,
     sha256,
     validate_config,
     verify_file,
 )
-from eat_deploy.policy.learned import LearnedPolicy
+from eat_deploy.policy.learned_policy import LearnedPolicy
 from sim_twin.embodiment import Embodiment
 from sim_twin.policy_io import layout_metadata
 
 _sha256 = sha256  # the name older callers import
+
+
 __all__ = ["CONFIG_VERSION", "EMBODIMENT_INPUTS", "KINDS", "EABCPolicy", "SequencePolicy", "build_model",
-           "embodiment_input", "load_model", "load_torch_policy", "parameter_tensors", "save_checkpoint"]
+           "embodiment_input", "load_model", "load_torch_policy", "parameter_tensors", "save_checkpoint",
+           "export_checkpoint"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,6 +154,32 @@ def load_model(path: Path, config: dict):
         state[k] = val
     model.load_state_dict(state, strict=True)
     return model.eval()
+
+
+def export_checkpoint(path: Path) -> dict:
+    """``eat-deploy policy export``: (re)write a checkpoint's ``model.onnx`` from its verified safetensors."""
+    from eat_deploy.policy.base import resolve
+    from eat_deploy.policy.export import write_onnx
+
+    path = resolve(path)
+    try:
+        config = json.loads((path / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PolicyError(f"{path / 'config.json'} is not a readable policy config: {exc}") from None
+    kind = config.get("kind") if isinstance(config, dict) else None
+    if kind not in KINDS:
+        raise PolicyError(f"{path}: kind {kind!r} has nothing to export (only {', '.join(KINDS)} run from "
+                          "model.onnx; the experts run in numpy)")
+    arch = config.get("architecture") if isinstance(config.get("architecture"), dict) else {}
+    if kind in ("eat", "transformer") and not has_onnx_export(kind, arch):
+        raise PolicyError(f"{path}: a windowed {kind} has no one-step update to export (it runs in torch)")
+    require_torch(f"{path}: exporting model.onnx")
+    model = load_model(path, config)
+    old = config.get("onnx_sha256")
+    diff = write_onnx(model, kind, path, config)
+    write_config(path, config)
+    return {"path": str(path), "kind": kind, "onnx_sha256": config["onnx_sha256"], "replaced": old is not None,
+            "unchanged": old == config["onnx_sha256"], "max_abs_diff": diff}
 
 
 # --------------------------------------------------------------------------------------------

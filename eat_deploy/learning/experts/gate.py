@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from eat_deploy.errors import UserError
+from eat_deploy.learning.experts.envs import clean_env, v2_clean_randomization, v2_env  # noqa: F401 (re-exported)
 from eat_deploy.learning.experts.registry import EXPERTS_DIR, load_manifest
 
 #: pass: mean distance >= this fraction of the commanded 0.5 m/s x 20 s, etc.
@@ -234,38 +235,6 @@ V2_NOISY_OBS_NOISE = 1.0
 #: iterations) at 63 of the 89 screens of a 31-minute stock-shape trial, none of which could pass
 V2_SCREEN_FALLS = (0.125, 0.25)
 V2_SCREEN_RELAX = 1.1
-
-
-def v2_clean_randomization(pushes: bool = True):
-    """Clean: nominal friction, no added mass, no actuation or sensor errors; task v2's pushes if ``pushes``."""
-    from sim_twin.env import Randomization
-    from sim_twin.terrain import FLAT
-
-    v2 = Randomization.v2()
-    if not pushes:
-        return Randomization.off()
-    return Randomization(friction=(FLAT.friction, FLAT.friction), added_mass=(0.0, 0.0),
-                         push_interval_s=v2.push_interval_s, push_vel=v2.push_vel)
-
-
-def v2_env(spec, shapes, command, seconds: float, rand, seed: int, nthread: int = 1, obs_noise: float = 0.0,
-           task_name: str = "v2"):
-    """A command task's env (v2, v3: its estimator too) with the deployed clamp, at fixed commands (one, or one
-    row per robot), standing start."""
-    import dataclasses
-
-    from eat_deploy.control.batched_step import ClampedEnv
-    from sim_twin.env import task
-
-    cfg, _ = task(task_name)
-    cfg = dataclasses.replace(cfg, episode_s=seconds, obs_noise=obs_noise, reset_base_vel=0.0, nthread=nthread)
-    return ClampedEnv(list(shapes), spec, cfg=cfg, rand=rand, seed=seed, command=np.asarray(command, dtype=float))
-
-
-def clean_env(spec, shapes, command, seconds: float, seed: int = 0, pushes: bool = True, nthread: int = 1,
-              task_name: str = "v2"):
-    """The clean condition's env (``experts gait`` and the gate's walking episodes)."""
-    return v2_env(spec, shapes, command, seconds, v2_clean_randomization(pushes), seed, nthread, task_name=task_name)
 
 
 def _rollout(env, act_fns, groups, settle_s: float = 0.0) -> dict:

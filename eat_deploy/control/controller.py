@@ -30,6 +30,11 @@ sample and published on ``eat_estimate`` with each command), or the robot's ``st
 Through phases 2-4 every step checks staleness (50 ms; the IMU's too with the own estimate), tilt and joint
 speed (and the guard's status);
 between steps the runner calls :meth:`Controller.watchdog` at the instant the state would become stale.
+
+This module holds the configuration, the step (the checks of every step and the policy phase) and the
+commands; the phases before the policy (set-up checks, waiting, standing up) are :mod:`.start`'s, the
+ending ones :mod:`.endings`', the run's travel and heading :mod:`.progress`' (mixins of :class:`Controller`),
+and the lock-step clock is :mod:`.clock`'s.
 The sender never goes silent without damping (the stock robot holds the last command forever), except
 through the guard on stale state, where the guard answers the silence.
 """
@@ -46,30 +51,30 @@ import numpy as np
 
 from calibration.joints import command_offsets
 from eat_deploy.control import policy_step, safety
+from eat_deploy.control.clock import PERIOD_S, LockstepClock
 from eat_deploy.control.endings import Endings
 from eat_deploy.control.guard_link import GuardLink
 from eat_deploy.control.modes import Mode
 from eat_deploy.control.own_commands import WARNING as OWN_WARNING
 from eat_deploy.control.own_commands import OwnCommands
-from eat_deploy.control.policy_step import ObsSpec
+from eat_deploy.control.progress import Progress
 from eat_deploy.control.safety import SafetyEvent
 from eat_deploy.control.shutdown import interrupted_by
-from eat_deploy.control.soft_stop import SoftStop, min_jerk
+from eat_deploy.control.soft_stop import SoftStop
+from eat_deploy.control.start import Start
 from eat_deploy.control.state import StateStore
 from eat_deploy.control.steering import STALE_S as STICKS_STALE_S
 from eat_deploy.control.steering import Steering
 from eat_deploy.control.summary import EventRecord, Stats, run_summary
 from eat_deploy.control.telemetry import LcmRecorder, Telemetry
 from eat_deploy.exit_codes import ExitCode
-from eat_deploy.policy.base import PolicyError
-from lcm_types.channels import COMMAND, GAMEPAD, IMU, LEG_DATA, OWN_ESTIMATE, RUN_COMMAND
+from lcm_types.channels import COMMAND, IMU, OWN_ESTIMATE, RUN_COMMAND
 from lcm_types.fast import encode_leg_control_command, encode_state_estimator
 from sim_twin import robot
 from sim_twin.embodiment import Embodiment
 from sim_twin.own_estimator import StreamEstimate
 from sim_twin.policy_io import FORWARD_COMMAND
 
-PERIOD_S = 0.02
 #: a step whose command goes out more than half a period late is a deadline miss
 MISS_LATENESS_S = PERIOD_S / 2
 _ZERO12 = np.zeros(robot.NUM_JOINTS)
@@ -112,7 +117,7 @@ class ControllerConfig:
     velocity: str = "own"
 
 
-class Controller(Endings):
+class Controller(Start, Progress, Endings):
     """The controller state machine; a runner calls :meth:`step` every period."""
 
     def __init__(
@@ -193,42 +198,7 @@ class Controller(Endings):
         if not self.done:
             self._warm_up()
 
-    def _warm_up(self, calls: int = 3) -> None:
-        """A few policy calls before anything is sent: lazy set-up (ONNX sessions, torch kernels) happens
-        now, not in the first 20 ms step, where it would trip the inference limit.  reset() at the go."""
-        try:
-            self.policy.reset([self.embodiment])
-            for _ in range(calls):
-                self.policy.act(self.obs_spec.zeros(1))
-        except Exception as exc:  # a policy that cannot even run on zeros: refuse before moving anything
-            self.refuse(f"policy {self.telemetry.policy!r} failed its warm-up call: {type(exc).__name__}: {exc}")
-
-    # --- set-up -------------------------------------------------------------------------------------
-    def _read_obs_spec(self) -> ObsSpec:
-        """What the policy observes (its config); a layout the builder cannot make is refused."""
-        try:
-            return ObsSpec.of(self.policy)
-        except PolicyError as exc:
-            self.refuse(f"policy {self.telemetry.policy!r}: {exc}")
-            return ObsSpec()
-
-    def _check_embodiment(self) -> None:
-        """The shape inside the policy's envelope (else its training range) runs; one line when it is
-        outside what the policy was trained on; outside the limit refused unless --allow-extrapolation."""
-        training, trained, envelope = safety.embodiment_limits(self.policy)
-        verdict = safety.judge_embodiment(self.embodiment, training, envelope, self.config.allow_extrapolation,
-                                          trained=trained)
-        if verdict.refusal is not None:
-            self.refuse(verdict.refusal)
-            return
-        self.extrapolating = verdict.extrapolating
-        if verdict.note is not None:
-            seen = ""
-            if training is not None and not training.contains(self.embodiment):  # an e-conditioned policy
-                clamped = getattr(self.policy, "embodiment_input", "") == "clamp"
-                seen = ", the policy sees " + ("the nearest trained shape" if clamped else "it as it is")
-            self.log(verdict.note + seen)
-
+    # --- subscriptions ------------------------------------------------------------------------------
     def close(self) -> None:
         self.state.close()
         self._close_watch()
@@ -346,20 +316,7 @@ class Controller(Endings):
             self._stop(ExitCode.OK, "operator stop (gamepad)", now, event=SafetyEvent.OPERATOR_STOP)
             return
         if self.mode == Mode.STANDING_UP:
-            s = (now - self._stand_t0) / self._stand_T
-            q_des = self._stand_q0 + (robot.DEFAULT_POSE - self._stand_q0) * min_jerk(s)
-            self._publish_pd(q_des, now)
-            if s >= 1.0 - 1e-9:
-                self.mode = Mode.READY
-                self.log(
-                    "standing; "
-                    + (
-                        "starting the policy (--yes)"
-                        if self.config.auto_go
-                        else "press Enter or gamepad A/Start to start the policy, Ctrl-C to abort"
-                    )
-                )
-            return
+            return self._step_standing_up(now)
         if self.mode == Mode.READY:
             if self._go or pad_go or self.config.auto_go:
                 self._start_policy(now)
@@ -367,74 +324,6 @@ class Controller(Endings):
                 self._publish_pd(robot.DEFAULT_POSE, now)
                 return
         self._step_policy(now, wall)
-
-    def _step_waiting(self, now: float, fresh: safety.Check) -> None:
-        if self.own_commands.foreign:
-            self.refuse(
-                f"another process is already publishing {COMMAND} ({self.own_commands.foreign} messages); "
-                "stop it first (GUI debug panel, a second eat-deploy run, a guard: then leave out --no-guard); "
-                "nothing was sent",
-            )
-            return
-        if self.watch is not None:
-            self.watch.poll()
-            if (why := self.watch.second_publisher(LEG_DATA)) is not None:
-                return self.refuse(f"refusing to start: {why}")
-        late = self.elapsed(now) > self.config.wait_timeout
-        if not fresh.ok:
-            if late:
-                self.refuse(f"no fresh state within {self.config.wait_timeout:g} s: {fresh.detail}", now)
-            else:
-                self.telemetry.send(mode=Mode.WAITING)
-            return
-        if not (imu := self._imu_fresh(now)).ok:
-            if late:
-                self.refuse(f"no fresh IMU on '{IMU}' within {self.config.wait_timeout:g} s for the own velocity "
-                            f"estimate ({imu.detail}); give --velocity robot to use the robot's state_estimator", now)
-            else:
-                self.telemetry.send(mode=Mode.WAITING)
-            return
-        if self.guard is not None and self.guard.not_ready() is not None:
-            if late:
-                self.refuse(self.guard.refusal(self.config.wait_timeout), now)
-            else:
-                self.telemetry.send(mode=Mode.WAITING)
-            return
-        if self.steering is not None and not self._gamepad_fresh(now):
-            if late:
-                self.refuse(f"no gamepad stream on '{GAMEPAD}' within {self.config.wait_timeout:g} s to steer the "
-                            "policy: start Cheetah's GUI with the gamepad (docs/robot.md), or give --no-gamepad with "
-                            "--command vx,vy,yaw", now)
-            else:
-                self.telemetry.send(mode=Mode.WAITING)
-            return
-        if self.watch is not None and self.elapsed(now) < self.config.watch_min_s - 1e-9:
-            return self.telemetry.send(mode=Mode.WAITING)  # one state sender heard so far: listen a little longer
-        tilt = safety.check_tilt(self.state.estimate.rpy)
-        if not tilt.ok:
-            self.refuse(f"refusing to start: {tilt.detail}", now)
-            return
-        self._close_watch()
-        q0 = np.clip(self.state.leg.q, safety.JOINT_LOWER, safety.JOINT_UPPER)
-        self._stand_q0 = q0
-        self._q_des = q0.copy()
-        self._stand_t0 = now
-        dist = float(np.max(np.abs(robot.DEFAULT_POSE - q0)))
-        self._stand_T = max(self.config.stand_min_s, dist / self.config.stand_rate)
-        self.mode = Mode.STANDING_UP
-        self.log(f"fresh state; standing up over {self._stand_T:.1f} s")
-
-    def _start_policy(self, now: float) -> None:
-        self.policy.reset([self.embodiment])
-        self._last_action = np.zeros(robot.NUM_JOINTS, dtype=np.float32)
-        self._policy_t0 = now
-        self._p0 = self._position().copy()
-        self._kp, self._kd = safety.policy_gains()
-        self.mode = Mode.POLICY
-        self.log(
-            f"policy {self.telemetry.policy!r} running"
-            + (f" for {self.config.seconds:g} s" if self.config.seconds else "")
-        )
 
     def _step_policy(self, now: float, wall: float) -> None:
         if self.config.seconds is not None and now - self._policy_t0 >= self.config.seconds - 1e-9:
@@ -573,7 +462,7 @@ class Controller(Endings):
             t = min(t, imu)
         return t + self.config.stale_timeout
 
-    # --- reporting ----------------------------------------------------------------------------------
+    # --- the gamepad ------------------------------------------------------------------------------
     def _gamepad_fresh(self, now: float) -> bool:
         pad = self.state.gamepad
         return pad is not None and now - pad.received_at <= STICKS_STALE_S
@@ -587,77 +476,9 @@ class Controller(Endings):
         self._last_pad_go = pad.go
         return go, pad.stop
 
-    def _update_fell(self) -> None:
-        st = self.state.status
-        if st is None:
-            return
-        if st.fell and self._policy_t0 is not None:
-            self.fell = True
-        if not self._shape_checked:  # a twin reports its shape: it must be the one given to the policy
-            self._shape_checked = True
-            if max(abs(a - b) for a, b in zip(st.embodiment, self.embodiment.to_list(), strict=True)) > 1e-3:
-                self.twin_embodiment_mismatch = list(st.embodiment)
-                self.log(
-                    f"warning: the twin simulates embodiment {tuple(round(v, 3) for v in st.embodiment)}, "
-                    f"the policy is told {self.embodiment}"
-                )
-
-    def _track_heading(self, yaw: float) -> None:
-        if self._yaw_last is not None:
-            self.heading_change += float(np.angle(np.exp(1j * (yaw - self._yaw_last))))
-        self._yaw_last = yaw
-
-    def displacement(self) -> float:
-        """Horizontal distance (the velocity source's x, y) from where the policy started [m]; frozen at its end."""
-        if self._displacement_final is not None:
-            return self._displacement_final
-        if self._p0 is None or self.state.estimate is None:
-            return 0.0
-        return float(np.linalg.norm(self._position()[:2] - self._p0[:2]))
-
-    def distance(self) -> float:
-        """Forward travel (the velocity source's x) under the policy; frozen when the policy phase ends."""
-        if self._distance_final is not None:
-            return self._distance_final
-        if self._p0 is None or self.state.estimate is None:
-            return 0.0
-        return float(self._position()[0] - self._p0[0])
-
-    def policy_seconds(self) -> float:
-        if self._policy_t0 is None:
-            return 0.0
-        end = self._policy_t_last if self._policy_t_last is not None else self._policy_t0
-        return float(end - self._policy_t0)
-
-    @property
-    def foreign_commands(self) -> int:
-        """``spi_debug_cmd`` messages heard that this controller did not send (a second sender)."""
-        return self.own_commands.foreign
-
     def summary(self) -> dict:
         """The run's JSON summary (:func:`eat_deploy.control.summary.run_summary`)."""
         return run_summary(self, "lockstep" if isinstance(self.clock, LockstepClock) else "realtime")
-
-
-class LockstepClock:
-    """Controller time for lock-step and in-process runs: ``k * period`` for the k-th step.
-
-    Messages received between step k-1 and step k are stamped with step k's time, so a state
-    that arrived during the last period has age 0 and each period without one adds ``period``.
-    """
-
-    def __init__(self, period: float = PERIOD_S) -> None:
-        self.period = period
-        self.k = 1
-
-    def __call__(self) -> float:
-        return self.k * self.period
-
-    def next_tick(self) -> float:
-        return self.k * self.period
-
-    def advance(self) -> None:
-        self.k += 1
 
 
 __all__ = [

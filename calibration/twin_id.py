@@ -49,8 +49,6 @@ MAX_LATENCY_S = 0.02
 TICK = 0.002
 #: where ``calibrate twin`` writes by default, below the working directory
 WORK_PATH = WORK_DIR / "twin_params.json"
-#: upper bound of the fitted clamp: the rotor limit at the joint (18 / 18 / 28 N m)
-TORQUE_UPPER = np.array([18.0, 18.0, 28.0])
 #: a joint type must reach this speed [rad/s] in the passive segments for them to fit its damping and friction
 PASSIVE_MIN_SPEED = 0.2
 
@@ -222,7 +220,7 @@ class _Problem:
         lo, hi = [], []
         for n, i in self.layout():
             if n == "torque_limit":
-                a, b = 1.0, float(TORQUE_UPPER[i])
+                a, b = 1.0, float(robot.MOTOR_TORQUE_LIMIT[i])  # up to the motors' limit at the joint
             else:
                 a, b = {"gain": (0.1, 5.0), "damping": (0.0, 2.0), "friction": (0.0, 3.0)}[n]
             lo.append(a)

@@ -57,7 +57,7 @@ class ActuatorParams:
     #: 2 Kt N: back-EMF volts per joint rad/s
     emf_per_speed = 2.0 * robot.MOTOR_KT * robot.GEAR_RATIO
     #: rotor torque limit at the joint
-    motor_limit = robot.GEAR_RATIO * robot.MOTOR_TAU_MAX
+    motor_limit = robot.MOTOR_TORQUE_LIMIT
 
 
 DEFAULT_PARAMS = ActuatorParams()

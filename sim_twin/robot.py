@@ -95,8 +95,8 @@ class JointLimits:
       ``SpineBoard.cpp`` (``q_limit_p`` 1.5 / 5.0 / none, ``kp_softstop`` 100, ``kd_softstop``
       0.4, ``max_torque`` 17 / 17 / 26).
 
-    The rotor limit (MOTOR_TAU_MAX at the joint, 18 / 18 / 28 N m) belongs to the motor model
-    (sim_twin.actuation).  No joint velocity limit is enforced anywhere: the motor's back-EMF
+    The rotor limit (MOTOR_TAU_MAX at the joint, :data:`MOTOR_TORQUE_LIMIT`, 18 / 18 / 28 N m) belongs to
+    the motor model (sim_twin.actuation).  No joint velocity limit is enforced anywhere: the motor's back-EMF
     window is what limits speed.
     """
 
@@ -133,6 +133,8 @@ SOFT_STOP_KP = 100.0
 SOFT_STOP_KD = 0.4
 #: spine-board torque clamp per joint [N m]
 SPINE_TORQUE_LIMIT = _per_joint("torque")
+#: the motors' limit at the joint per joint [N m]: MOTOR_TAU_MAX through the gear, 18 / 18 / 28 (sim_twin.actuation)
+MOTOR_TORQUE_LIMIT = GEAR_RATIO * MOTOR_TAU_MAX
 
 # --- reference poses (robot order) ----------------------------------------------------
 STAND_POSE = np.array([0.0, -0.8, 1.6] * NUM_LEGS)

@@ -2,7 +2,7 @@
 
 A policy's training range says which shapes it saw; the envelope says where it was *measured* to walk:
 the largest axis-aligned box of a product grid in which every measured cell falls at or below the clean
-target (:data:`TARGET_FALL_RATE`, the issue's "EAT falls <= 2 % clean").  ``run`` and ``demo`` accept any
+target (:data:`TARGET_FALL_RATE`, "EAT falls <= 2 % clean").  ``run`` and ``demo`` accept any
 shape inside it (:func:`eat_deploy.control.safety.judge_embodiment`), and refuse outside it.
 
 Measurement: per cell ``agents`` robots of :func:`eat_deploy.learning.evaluate.rollout` (the controller's
@@ -30,7 +30,7 @@ import numpy as np
 from eat_deploy.learning.evaluate import save_figure
 from sim_twin.embodiment import FIELDS, STOCK, Embodiment, EmbodimentBox, EmbodimentError
 
-#: the clean fall-rate target of the issue (EAT falls <= 2 % clean): a cell above it is outside the envelope
+#: the clean fall-rate target (EAT falls <= 2 % clean): a cell above it is outside the envelope
 TARGET_FALL_RATE = 0.02
 #: the default grid: paper80's torsos and tibias, the stock 0.195 m tibia, the off-grid 0.175 m and a
 #: torso just outside the trained 0.2-0.4 at each end (tibias under 0.15 are shorter than any expert's)

@@ -49,8 +49,6 @@ MAX_LATENCY_S = 0.02
 TICK = 0.002
 #: where ``calibrate twin`` writes by default, below the working directory
 WORK_PATH = WORK_DIR / "twin_params.json"
-#: upper bound of the fitted clamp: the rotor limit at the joint (18 / 18 / 28 N m)
-TORQUE_UPPER = np.array([18.0, 18.0, 28.0])
 #: a joint type must reach this speed [rad/s] in the passive segments for them to fit its damping and friction
 PASSIVE_MIN_SPEED = 0.2
 
@@ -145,6 +143,7 @@ def simulate_log(path: Path, twin, commands, seconds: float | None = None, t0_us
     the number of events."""
     import lcm
 
+    from lcm_types.channels import COMMAND, LEG_DATA, STATE_ESTIMATOR
     from lcm_types.fast import (
         decode_leg_control_command,
         encode_leg_control_command,
@@ -170,14 +169,14 @@ def simulate_log(path: Path, twin, commands, seconds: float | None = None, t0_us
             while j < len(commands) and commands[j][0] <= t + 1e-9:
                 _, q_des, kp, kd = commands[j]
                 data = encode_leg_control_command(zero, zero, q_des, zero, zero, zero, zero, zero, kp, kd)
-                log.write_event(stamp, "spi_debug_cmd", data)
+                log.write_event(stamp, COMMAND, data)
                 c = decode_leg_control_command(data)
                 twin.set_command(JointCommand.spi_debug(c["q_des"], c["kp_joint"], c["kd_joint"]))
                 j += 1
                 n += 1
             s = twin.state()
-            log.write_event(stamp, "leg_control_data", encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
-            log.write_event(stamp, "state_estimator", encode_state_estimator(
+            log.write_event(stamp, LEG_DATA, encode_leg_control_data(s.q, s.qd, s.p, s.v, s.tau_est))
+            log.write_event(stamp, STATE_ESTIMATOR, encode_state_estimator(
                 s.position, s.v_world, s.v_body, s.rpy, s.omega_body, s.omega_world, s.quat))
             n += 2
             twin.step(every)
@@ -221,7 +220,7 @@ class _Problem:
         lo, hi = [], []
         for n, i in self.layout():
             if n == "torque_limit":
-                a, b = 1.0, float(TORQUE_UPPER[i])
+                a, b = 1.0, float(robot.MOTOR_TORQUE_LIMIT[i])  # up to the motors' limit at the joint
             else:
                 a, b = {"gain": (0.1, 5.0), "damping": (0.0, 2.0), "friction": (0.0, 3.0)}[n]
             lo.append(a)

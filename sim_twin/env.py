@@ -182,13 +182,15 @@ class EnvConfig:
     def v3(cls, **overrides) -> EnvConfig:
         """Task v3: task v2 observing what ``run`` gives a policy on the robot (layout v1+command, the base velocity
         from the own estimate, computed every physics step), a critic that also reads the true velocity, the
-        contacts, the friction and the payload, a higher swing-apex target (0.45 x tibia) at a lower weight (3: at 6
-        the touchdown reward was twice the tracking reward, and the policy outran every command by 0.2-0.3 m/s), a
-        tighter tracking (sigma 0.15), and v2's stand terms at the strengths expert-v2-trial stood still with (drift -2, joint speed -0.005:
-        at -8 the positive-only clip flattens the reward of a robot creeping at 0.2 m/s to zero, and the policy
-        never learns to stop), plus a reward for the share of feet on the ground under the zero command (stand on
-        four feet: trotting in place cost more in joint speed than it lost in tracking); ``overrides`` replace any
-        field."""
+        contacts, the friction and the payload; ``overrides`` replace any field.  Its rewards differ from v2's:
+
+        * the swing apex's target is higher (0.45 x tibia) at a lower weight (3: at 6 the touchdown reward was
+          twice the tracking reward, and the policy outran every command by 0.2-0.3 m/s), tracking sigma 0.15;
+        * v2's stand terms at the strengths expert-v2-trial stood still with (drift -2, joint speed -0.005: at -8
+          the positive-only clip flattens the reward of a robot creeping at 0.2 m/s to zero);
+        * a reward for the share of feet on the ground under the zero command (stand on four feet: trotting in
+          place cost more in joint speed than it lost in tracking).
+        """
         v3 = dict(obs_layout="v1+command", estimator="own", clearance_ratio=0.45, tracking_sigma=0.15,
                   privileged=PRIVILEGED,
                   reward_scales={**REWARD_SCALES_V2, "feet_clearance": 3.0, "stand_drift": -2.0, "stand_still": -0.005,

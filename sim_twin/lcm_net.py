@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl
 
-from lcm_types.channels import LEG_DATA
+from lcm_types.channels import GAMEPAD, LEG_DATA
 
 #: LCM's default URL (no argument, no $LCM_DEFAULT_URL): host-only multicast
 LCM_DEFAULT_URL = "udpm://239.255.76.67:7667?ttl=0"
@@ -41,8 +41,8 @@ MULTICAST_PROVIDERS = ("udpm", "mpudpm")
 
 #: who the publishers of a watched channel are, in the refusal
 WHO_PUBLISHES = {
-    "leg_control_data": "the robot and a twin (or two twins)",
-    "interface": "two gamepads (two Cheetah GUIs, or a GUI and a script)",
+    LEG_DATA: "the robot and a twin (or two twins)",
+    GAMEPAD: "two gamepads (two Cheetah GUIs, or a GUI and a script)",
 }
 
 SHORT_MAGIC = 0x4C433032  # "LC02"

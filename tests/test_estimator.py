@@ -241,7 +241,8 @@ def test_the_twin_publishes_the_robots_estimate_on_state_estimator():
     # the estimate is the robot's: the feet are on the ground, so the height is the feet's centres' depth
     assert msg.p[2] == pytest.approx(twin.base_position[2] - robot.FOOT_RADIUS, abs=0.005)
     assert np.all(np.abs(msg.vBody) < 0.02)
-    # a shove: ground truth jumps at once, the robot's estimate lags, then follows
+    # a shove (a 50 ms force): ground truth follows it, and so does the robot's estimate, whose accelerometer feels
+    # the force
     truth = {}
     for kind in ("cheater", "robot"):
         lc, twin, server, got = serve(kind)
@@ -249,7 +250,7 @@ def test_the_twin_publishes_the_robots_estimate_on_state_estimator():
         push = eat_twin_control_t()
         push.command, push.push_velocity = TwinControl.PUSH, [0.5, 0.0, 0.0]
         server.apply_control(push)
-        server.advance(0.004)
+        server.advance(0.06)
         lcm_io.drain(lc)
         truth[kind] = (got[-1].vWorld[0], twin.data.qvel[0])
         server.advance(0.5)
@@ -258,7 +259,7 @@ def test_the_twin_publishes_the_robots_estimate_on_state_estimator():
     est, true, est_later, true_later = truth["cheater"]
     assert est == pytest.approx(true, abs=0.01) and est_later == pytest.approx(true_later, abs=0.01)
     est, true, est_later, true_later = truth["robot"]
-    assert est < 0.1 < true and est_later == pytest.approx(true_later, abs=0.05)
+    assert true > 0.3 and est == pytest.approx(true, abs=0.05) and est_later == pytest.approx(true_later, abs=0.05)
 
 
 def test_an_unknown_estimator_is_refused_and_cheater_mode_stays_ground_truth():

@@ -21,6 +21,7 @@ from eat_deploy.faults import stack
 from eat_deploy.faults.inject import GamepadStream
 from eat_deploy.faults.wire import Wire, is_damping, is_policy_command
 from lcm_types import gamepad_lcmt
+from lcm_types.channels import COMMAND
 
 URL = NETNS_URL
 POLICY = "expert-v2-trial"  # command-conditioned: the sticks steer it
@@ -70,7 +71,7 @@ def test_a_second_gamepad_under_way_is_the_soft_stop():
         pads.append(GamepadStream(URL))
         run = _steered_run("--seconds", "4", "--wait-timeout", "10")
         end = time.monotonic() + 40
-        while wire.count("spi_debug_cmd", where=is_policy_command) < 25 and run.poll() is None:  # 0.5 s walked
+        while wire.count(COMMAND, where=is_policy_command) < 25 and run.poll() is None:  # 0.5 s walked
             assert time.monotonic() < end, "the policy did not start"
             time.sleep(0.02)
         second_at = time.monotonic()
@@ -85,7 +86,7 @@ def test_a_second_gamepad_under_way_is_the_soft_stop():
     s = json.loads(out)
     assert "2 publishers of interface" in s["stop_reason"], s
     assert sum("SAFETY: 2 publishers of interface" in line for line in err.splitlines()) == 1, err
-    cmds = wire.of("spi_debug_cmd")
+    cmds = wire.of(COMMAND)
     last_policy = max(t for t, c in cmds if is_policy_command(c))
     print(f"second gamepad -> last policy command: {(last_policy - second_at) * 1e3:.0f} ms, "
           f"heading change {s['heading_change_rad']:+.3f} rad")

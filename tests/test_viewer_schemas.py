@@ -19,6 +19,7 @@ import pytest
 
 from eat_deploy import viewer_json
 from eat_deploy.live import scene as sc
+from lcm_types.channels import LEG_DATA, STATE_ESTIMATOR, TELEMETRY
 
 TYPES = {"object", "array", "number", "integer", "string", "boolean"}
 
@@ -72,7 +73,7 @@ def mcap_file(tmp_path_factory):
     log = d / "run.lcmlog"
     assert run_logged(load_policy("stand"), Embodiment(0.3, 0.2, 0.2), seconds=0.5, log=log)["exit_code"] == 0
     events = scan_log(log).events
-    last = next(e for e in reversed(events) if e.channel == "eat_telemetry")
+    last = next(e for e in reversed(events) if e.channel == TELEMETRY)
     bad = eat_telemetry_t.decode(last.data)
     bad.mode, bad.distance_m = 3, -math.inf
     bad.action = [math.nan if i == 2 else v for i, v in enumerate(bad.action)]
@@ -101,10 +102,10 @@ def test_every_exported_schema_loads_and_every_json_message_matches_it(mcap_file
             assert problems == [], (channel.topic, problems[:5])
             checked[channel.topic] = checked.get(channel.topic, 0) + 1
             nonfinite += [(channel.topic, msg[viewer_json.NONFINITE])] if viewer_json.NONFINITE in msg else []
-    assert {"leg_control_data", "state_estimator", "eat_telemetry", "/controller", "/policy"} <= set(checked), checked
+    assert {LEG_DATA, STATE_ESTIMATOR, TELEMETRY, "/controller", "/policy"} <= set(checked), checked
     assert checked["/controller"] >= 10
     # the non-finite telemetry: numbers (+-1e999, read back as +-inf), each one named
-    assert ("eat_telemetry", ["action[2]=nan", "q_des[0]=inf", "distance_m=-inf"]) in nonfinite, nonfinite
+    assert (TELEMETRY, ["action[2]=nan", "q_des[0]=inf", "distance_m=-inf"]) in nonfinite, nonfinite
     assert ("/policy", ["action[2]=nan", "q_des[0]=inf"]) in nonfinite, nonfinite
     assert ("/controller", ["distance_m=-inf"]) in nonfinite, nonfinite
 

@@ -211,11 +211,24 @@ def test_train_grid_on_a_local_process_pool(tmp_path):
     st = json.loads(res.stdout)
     assert (st["finished"], st["left"], st["running"]) == (2, 0, [])
     assert [d["name"] for d in st["done"]] == ["t0300_f0200_h0200", "t0300_f0250_h0200"] and st["eta_s"] is not None
+    res = CliRunner().invoke(app, ["experts", "card", "--experts", str(tmp_path / "experts")])
+    assert res.exit_code == 0, res.output
+    card = (tmp_path / "experts" / "t0300_f0250_h0200" / "card.md").read_text()
+    assert "(0.3, 0.25, 0.2)" in card and "## Gate" in card and "started from t0300_f0200_h0200_seed0" in card
+
     assert seen[0]["note"] == "root race" and seen[-1]["note"] == "done"
     root_cfg = json.loads((tmp_path / "single" / "config.json").read_text())
     assert root_cfg["embodiment"] == [0.3, 0.2, 0.2] and root_cfg["training"]["ppo"]["num_envs"] == 32
     for r in man["experts"]:
         load_policy(tmp_path / "experts" / r["checkpoint"])
+
+def test_an_expert_records_the_velocity_source_its_task_observes():
+    """Both exporters (the job's, the root race's) write obs from one function: v3 observes the own estimate."""
+    from sim_twin.env import EnvConfig
+
+    assert registry.obs_record(EnvConfig.v3())["velocity_source"] == "own"
+    assert registry.obs_record(EnvConfig())["velocity_source"] == "truth"
+    assert registry.obs_record(EnvConfig.v2())["velocity_source"] is None  # layout v2 has no base velocity
 
 
 def test_train_writes_below_the_working_directory_and_checks_it_first(tmp_path, monkeypatch):

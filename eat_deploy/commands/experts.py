@@ -126,6 +126,18 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
               f"registry {res['registry']}, checkpoints and logs {res['runs']}"
               + (f", stock expert {res['single_out']}" if res["single_out"] else ""))
 
+    @experts_app.command("card")
+    def card(
+        experts: Path = typer.Option(EXPERTS_DIR, help="expert registry folder"),
+    ) -> None:
+        """Write each expert's model card (card.md beside its config.json: observation, training, gate)."""
+        from eat_deploy.learning.experts.card import write_cards
+
+        paths = write_cards(experts)
+        if not paths:
+            raise UserError(f"no experts in {experts}")
+        print(f"{len(paths)} cards written in {experts}")
+
     @experts_app.command("status")
     def status(
         runs: Path = typer.Option(EXPERTS_RUNS, help="the campaign's checkpoints and logs (experts train --runs)"),

@@ -83,6 +83,14 @@ def training_record(settings: dict, cfg, rand, **fields) -> dict:
             "kp": cfg.kp, "kd": cfg.kd, **fields, "env": cfg.to_dict(), "randomization": rand.__dict__}
 
 
+def obs_record(cfg) -> dict:
+    """What an expert's config records about its observations: the task's layout and the velocity source its
+    estimator gives (``config["obs"]``)."""
+    from sim_twin.policy_io import ESTIMATOR_SOURCE, layout_metadata
+
+    return layout_metadata(cfg.obs_layout, ESTIMATOR_SOURCE[cfg.estimator])
+
+
 def export_checkpoint(run: Path, out: Path, res: dict, settings: dict) -> None:
     """Export a run's checkpoint actor as an expert (the root race trains without exporting)."""
     import torch
@@ -90,14 +98,13 @@ def export_checkpoint(run: Path, out: Path, res: dict, settings: dict) -> None:
     from eat_deploy.learning.experts.settings import env_config
     from eat_deploy.policy.expert import export_actor
     from sim_twin.embodiment import Embodiment
-    from sim_twin.policy_io import layout_metadata
 
     task = res.get("task", "v1")
     cfg, rand = env_config(task)
     layers = checkpoint_layers(torch.load(Path(run) / "ckpt.pt", weights_only=True))
     training = training_record(settings, cfg, rand, steps=res["steps"], wall_s=res["wall_s"],
                                parent=res.get("parent"), task=task)
-    extra = {"training": training, "gate": res["gate"], "obs": layout_metadata(cfg.obs_layout)}
+    extra = {"training": training, "gate": res["gate"], "obs": obs_record(cfg)}
     if res.get("gate") and not res["gate"].get("pass"):
         extra["note"] = "did not pass the gate within max_steps"
     export_actor(out, layers, embodiment=Embodiment.from_sequence(res["shape"]), extra=extra)

@@ -33,7 +33,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 
 from eat_deploy.learning.experts import gate as gates
-from eat_deploy.learning.experts.registry import relative, shape_name, training_record
+from eat_deploy.learning.experts.registry import obs_record, relative, shape_name, training_record
 from eat_deploy.learning.experts.settings import (
     JOB_MAX_STEPS,
     LOG_EVERY,
@@ -222,7 +222,6 @@ class _Job:
     def finish(self, best, passed: bool, last_gate: dict | None, max_steps: int) -> dict:
         """Export the kept actor (the best gate so far, or the passing last one) and the job's record."""
         from eat_deploy.policy.expert import export_actor
-        from sim_twin.policy_io import ESTIMATOR_SOURCE, layout_metadata
 
         wall = self.wall()
         if best is None or (passed and best[0] is not last_gate and last_gate["pass"]):
@@ -234,7 +233,7 @@ class _Job:
         extra = {"training": training_record(self.settings, self.cfg, self.rand, steps=self.steps,
                                              wall_s=round(wall, 1), parent=parent, seed=self.seed,
                                              task=self.task),
-                 "gate": gate, "obs": layout_metadata(self.cfg.obs_layout, ESTIMATOR_SOURCE[self.cfg.estimator])}
+                 "gate": gate, "obs": obs_record(self.cfg)}
         if not self.job.get("no_export"):
             export_actor(Path(self.job["out_dir"]) / self.name, layers, embodiment=self.e, extra=extra)
         return {"name": self.name, "task": self.task, "shape": self.e.to_list(), "steps": self.steps,

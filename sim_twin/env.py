@@ -573,7 +573,7 @@ class LeggedEnv:
         rot = _quat_to_mat(quat)
         a_world = (qvel[:, :3] - v_before) / self.cfg.dt
         a_world[:, 2] += robot_estimator.GRAVITY
-        acc = np.einsum("nji,nj->ni", rot, a_world)
+        acc = (a_world[:, None, :] @ rot)[:, 0]  # R^T a
         gyro = qvel[:, 3:6].copy()
         level, noise = self.cfg.obs_noise, self.imu_noise
         if level > 0:

@@ -123,7 +123,6 @@ class OwnEstimator:
         self.v_world = np.zeros((batch, 3))
         self.variance = np.full((batch, 1), _P0)
         self.position = np.zeros((batch, 3))
-        self.v_body = np.zeros((batch, 3))
         self.rot = np.tile(np.eye(3), (batch, 1, 1))
         self.omega_body = np.zeros((batch, 3))
         self.weights = np.zeros((batch, 4))  # trust x slip gate: each foot's share of the last correction
@@ -141,7 +140,6 @@ class OwnEstimator:
         self.variance[sel] = _P0 if v_world is None else _P_KNOWN
         self._lost_s[sel] = 0.0
         self.position[sel] = 0.0
-        self.v_body[sel] = 0.0
         self.weights[sel] = 0.0
 
     @property
@@ -220,9 +218,9 @@ class OwnEstimator:
         limit = prm.gate + 3.0 * np.sqrt(var)
         w = trust * ((err * err).sum(axis=2) < limit * limit)
         total = w.sum(axis=1, keepdims=True)
-        lost = (total[:, 0] == 0.0) & (trust >= 1.0).any(axis=1)  # feet that hold the ground, every one gated out
-        self._lost_s = np.where(lost, self._lost_s + self.dt, 0.0)
-        if (self._lost_s > prm.escape_s).any():  # locked out (the estimate is off): widen the gate until one fits
+        lost = (total[:, 0] == 0.0) & (trust.max(axis=1) >= 1.0)  # feet that hold the ground, every one gated out
+        self._lost_s = (self._lost_s + self.dt) * lost
+        if self._lost_s.max() > prm.escape_s:  # locked out (the estimate is off): widen the gate until one fits
             var = np.where((self._lost_s > prm.escape_s)[:, None], var * prm.inflate, var)
         info = total / self._r
         gain = var * info / (1.0 + var * info)
@@ -230,8 +228,13 @@ class OwnEstimator:
         self.v_world = vw + gain * (mean - vw)
         self.variance = var - gain * var
         self.position += self.dt * self.v_world
-        self.v_body = (self.v_world[:, None, :] @ m.rot)[:, 0]
         self.rot, self.omega_body, self.weights, self._height = m.rot, m.omega, w, m.height
+
+    @property
+    def v_body(self) -> np.ndarray:
+        """(B, 3) the last update's velocity in the body frame (computed when read: the env reads it once a policy
+        step, after four updates)."""
+        return (self.v_world[:, None, :] @ self.rot)[:, 0]
 
     def _zero_yaw(self, quat: np.ndarray) -> None:
         """The robot's orientation estimator removes the first reading's yaw: so does this one."""

@@ -65,13 +65,14 @@ def foot_heights(env) -> tuple[np.ndarray, np.ndarray]:
 
 def record_gait(act, embodiment, spec, command=(0.5, 0.0, 0.0), seconds: float = 2.0, settle_s: float = 1.0,
                 seed: int = 0) -> dict:
-    """One clean robot (task v2, no randomisation, no pushes) under ``command``: foot heights and contacts over
+    """One clean robot (task v2, or v3 for a policy that observes the own estimate; no randomisation, no pushes)
+    under ``command``: foot heights and contacts over
     ``seconds`` after ``settle_s``, through the deployed clamp.  ``act`` maps (1, ``spec.obs_dim``) to (1, 12)."""
     from eat_deploy.learning.experts.envs import clean_env
 
     # one step longer than recorded: the time-out step resets the robot, and its state is the next episode's
     env = clean_env(spec, [embodiment], np.asarray(command, dtype=float), settle_s + seconds + 0.05, seed=seed,
-                    pushes=False)
+                    pushes=False, task_name="v3" if spec.velocity_source == "own" else "v2")
     obs = env.reset()
     dt = env.cfg.policy_dt
     t, heights, contacts = [], [], []

@@ -314,23 +314,27 @@ class TwinServer:
         # real time: sleep after every controller tick so state leaves evenly every 2 ms,
         # as on the robot (a 20 ms chunk would publish 10 states in a burst)
         chunk = CONTROL_TICK if pacing == "realtime" else LOCKSTEP_PERIOD
-        t0_wall, t0_sim = time.perf_counter(), self.twin.time
+        # the pacer's own clock: simulated seconds served since the start, which a reset (the twin's time back to 0)
+        # does not rewind, and wall seconds not counting the pauses
+        t0_wall, sim = time.perf_counter(), 0.0
         last_report = t0_wall
-        while not self.shutdown and (seconds is None or self.twin.time - t0_sim < seconds - 1e-9):
+        while not self.shutdown and (seconds is None or sim < seconds - 1e-9):
             if self.paused:
+                paused_at = time.perf_counter()
                 lcm_io.handle_timeout(self.lc, 20)
                 self.poll()
+                t0_wall += time.perf_counter() - paused_at
                 if self.shutdown:
                     break
                 self.publish_status()
                 continue
             before = self.stats.commands
             self.advance(chunk)
+            sim += chunk
             if pacing == "lockstep":
                 self.publish_status()  # the controller's turn
                 self._wait_for_command(before, lockstep_timeout)
             elapsed = time.perf_counter() - t0_wall
-            sim = self.twin.time - t0_sim
             if pacing == "realtime" and sim > elapsed:
                 time.sleep(sim - elapsed)
                 elapsed = time.perf_counter() - t0_wall

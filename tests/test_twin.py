@@ -207,3 +207,34 @@ def test_bench_twin_reports_the_rates_and_the_pieces():
     loop = p["loop_us_per_sim_ms"]
     assert set(loop) == {"full", "without_imu", "without_imu_and_state", "raw_mj_step"}
     assert all(v > 0 for v in [*loop.values(), *p["alone_us_per_call"].values()])
+
+
+def test_the_realtime_pacer_keeps_the_robots_rates_after_each_reset():
+    """A reset puts the twin's clock back to 0; the pacer's own clock goes on, so every reset is followed by
+    500 state messages a second, not a flat-out catch-up (it ran at 1,600-2,800/s when it paced on the twin's
+    clock)."""
+    import time
+
+    from lcm_types import eat_twin_control_t
+    from sim_twin.server import TwinControl
+
+    lc = lcm.LCM("memq://")
+    server = TwinServer(Twin(estimator="cheater"), lc)
+    stamps: list[float] = []
+    lc.subscribe(STATE_ESTIMATOR, lambda c, d: stamps.append(time.perf_counter()))
+    resets: list[float] = []
+
+    def on_tick(srv, elapsed: float) -> None:
+        if len(resets) < 5 and elapsed > 0.4 * (len(resets) + 1):
+            msg = eat_twin_control_t()
+            msg.command = TwinControl.RESET
+            srv.apply_control(msg)
+            resets.append(time.perf_counter())
+
+    server.run(seconds=2.4, pacing="realtime", on_tick=on_tick)
+    server.close()
+    assert len(resets) == 5
+    t = np.array(stamps)
+    for r in resets:
+        rate = ((t > r + 0.05) & (t < r + 0.35)).sum() / 0.3
+        assert 400 < rate < 600, rate

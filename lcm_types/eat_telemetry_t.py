@@ -36,6 +36,7 @@ class eat_telemetry_t(object):
     8 operator stop         (e-stop / damping requested from the gamepad or GUI)
     9 sequence error        (state sequence numbers went backwards or jumped)
     10 distance limit        (distance_m beyond the allowed travel)
+    11 stale IMU             (microstrain older than the timeout: the own velocity estimate has no IMU)
     """
 
     __slots__ = ["timestamp_us", "sequence", "state_sequence", "state_age_ms", "inference_ms", "mode", "safety_event", "action", "q_des", "observation", "embodiment", "policy", "distance_m"]

@@ -369,8 +369,8 @@ def test_wizard_hardware_launch_path_without_a_tty(tmp_path):
         morph, log = write_trial_files(session, build, index)
         assert json.loads(morph.read_text())["embodiment"] == build.embodiment.to_list()
         cmd = hardware_run_command(morph, log, session.config.controller, 15)
-        assert cmd[3:] == ["run", "--morphology", str(morph), "--log", str(log), "--json", "--allow-extrapolation",
-                           "--policy", "eat", "--seconds", "15"]
+        assert cmd[3:] == ["run", "--morphology", str(morph), "--log", str(log), "--force", "--json",
+                           "--allow-extrapolation", "--policy", "eat", "--seconds", "15"]
         fake = [sys.executable, "-c", "import sys; print('standing', file=sys.stderr); "
                 "print('{\"distance_m\": 1.1, \"fell\": false, \"policy_steps\": 50}')"]
         tail: list[str] = []

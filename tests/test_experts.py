@@ -361,7 +361,7 @@ def test_an_aborted_pool_stops_its_workers_and_sigterm_interrupts_the_grid():
     def running(pid: int) -> bool:  # a zombie (killed, not yet reaped by the pool's thread) runs nothing
         try:
             return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
-        except FileNotFoundError:
+        except (FileNotFoundError, ProcessLookupError):  # gone, or gone while being read
             return False
 
     deadline = time.monotonic() + 5

@@ -19,7 +19,7 @@ from lcm_types.channels import LEG_DATA
 from lcm_types.regenerate import generate
 
 PACKAGE_DIR = Path(lcm_types.__file__).resolve().parent
-NON_GENERATED = {"__init__.py", "fast.py", "regenerate.py"}
+NON_GENERATED = {"__init__.py", "channels.py", "fast.py", "regenerate.py"}
 
 # Reference values: docs/protocol.md (lcm-gen 1.5.3 on Cheetah-Software
 # c71c5a1). type: (base hash, fingerprint, encoded bytes incl. the 8-byte fingerprint)

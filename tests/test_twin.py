@@ -41,7 +41,7 @@ def test_latency_delays_the_command():
 
 
 def test_state_has_robot_semantics_and_start_yaw_is_removed():
-    twin = Twin()
+    twin = Twin(estimator="cheater")  # ground truth, in the frames the robot's estimate uses
     yaw = 0.7
     qpos = twin.model.key("default").qpos.copy()
     qpos[3:7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
@@ -110,7 +110,8 @@ def test_twin_control_messages_reset_pause_step_reshape_push_terrain_shutdown():
     vx = twin.data.qvel[0]
     lc.publish(TWIN_CONTROL, control(TwinControl.PUSH, push_velocity=[1.0, 0.0, 0.0]))
     server.poll()
-    assert twin.data.qvel[0] == pytest.approx(vx + 1.0)
+    server.advance(0.05)  # a shove is a 50 ms force on the trunk: the robot, held on the ground, gains most of it
+    assert twin.data.qvel[0] - vx > 0.6
     lc.publish(TWIN_CONTROL, control(TwinControl.RESET))
     server.poll()
     assert twin.time == 0.0 and not twin.command.enabled

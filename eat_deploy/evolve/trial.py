@@ -157,8 +157,10 @@ def hardware_run_command(morphology: Path, log: Path, controller: str | None, se
     With ``--allow-extrapolation``: the search box is the operator's choice (the catalogue's
     ``search_ranges``), so every suggestion in it runs; the build sheet says when one is outside the
     policy's training range (:func:`training_range`) and ``run`` warns once."""
-    cmd = [sys.executable, "-m", "eat_deploy.cli", "run", "--morphology", str(morphology), "--log", str(log), "--json",
-           "--allow-extrapolation"]
+    # --force: the wizard reserved this attempt's log itself (an empty file, so a run that never starts still
+    # takes its name)
+    cmd = [sys.executable, "-m", "eat_deploy.cli", "run", "--morphology", str(morphology), "--log", str(log), "--force",
+           "--json", "--allow-extrapolation"]
     if controller:
         cmd += ["--policy", controller]
     if seconds:

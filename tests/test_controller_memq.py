@@ -31,7 +31,6 @@ from lcm_types.channels import (
     GAMEPAD,
     IMU,
     LEG_DATA,
-    OWN_ESTIMATE,
     STATE_ESTIMATOR,
     TELEMETRY,
     TWIN_STATUS,
@@ -531,8 +530,11 @@ def test_slow_inference_trips_in_wall_clock_runs():
 @pytest.mark.parametrize("velocity", ["robot", "own"])
 def test_observation_is_built_from_the_right_fields(velocity):
     """Decode the robot's messages independently (generated classes) and rebuild each observation; the
-    velocity block is state_estimator's (``--velocity robot``) or the own estimate published on eat_estimate."""
+    velocity block is state_estimator's (``--velocity robot``) or the own estimate as of the leg message before
+    the step's newest (that one's update follows the command), recomputed here from the messages."""
     from eat_deploy.policy.expert import ExpertPolicy
+    from lcm_types.fast import decode_leg_control_data, decode_microstrain
+    from sim_twin.own_estimator import StreamEstimate
     from sim_twin.policy_io import build_observation, projected_gravity
 
     rng = np.random.default_rng(3)
@@ -545,17 +547,31 @@ def test_observation_is_built_from_the_right_fields(velocity):
     latest = {}
     ctrl.lc.subscribe(LEG_DATA, lambda c, d: latest.__setitem__("leg", leg_control_data_lcmt.decode(d)))
     ctrl.lc.subscribe(STATE_ESTIMATOR, lambda c, d: latest.__setitem__("se", state_estimator_lcmt.decode(d)))
-    ctrl.lc.subscribe(OWN_ESTIMATE, lambda c, d: latest.__setitem__("own", state_estimator_lcmt.decode(d)))
-    expected, last_action = [], np.zeros(12)
+    mirror, imu, pending = StreamEstimate(E.hip_positions(), E.shanks), [None], []
+    ctrl.lc.subscribe(IMU, lambda c, d: imu.__setitem__(0, decode_microstrain(d)))
+    ctrl.lc.subscribe(LEG_DATA, lambda c, d: pending.append((decode_leg_control_data(d), imu[0])))
+
+    def take(items) -> None:
+        for m, sample in items:
+            if sample is not None:
+                mirror.on_imu(sample)
+            mirror.on_leg(m)
+
+    expected, last_action, was_policy = [], np.zeros(12), False
     while not ctrl.done:
         loop.step()
         while ctrl.lc.handle_timeout(0) > 0:
             pass
         t = wire.telemetry[-1]
-        if t.mode == Mode.POLICY:
+        take(pending[:-1] if was_policy else pending)  # the mode the step began in decides
+        own_v = mirror.v_body.copy()
+        take(pending[-1:] if was_policy else [])
+        pending.clear()
+        was_policy = t.mode == Mode.POLICY
+        if was_policy:
             leg, se = latest["leg"], latest["se"]
             obs = build_observation(
-                np.array((se if velocity == "robot" else latest["own"]).vBody),
+                np.array(se.vBody) if velocity == "robot" else own_v,
                 np.array(se.omegaBody),
                 projected_gravity(np.array(se.quat)),
                 np.array(leg.q),

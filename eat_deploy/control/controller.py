@@ -290,6 +290,8 @@ class Controller(Start, Progress, Endings):
             self._step_stopping(now)
             return
         self._update_fell()
+        # the own estimate as of the leg message before the newest (the newest one's update follows the command)
+        self.state.catch_up(keep=1 if self.mode == Mode.POLICY else 0)
         fresh = safety.check_staleness(now, self.state.state_received_at(), self.config.stale_timeout)
         if self.mode == Mode.WAITING:
             self._step_waiting(now, fresh)
@@ -383,6 +385,7 @@ class Controller(Start, Progress, Endings):
     ) -> None:
         self._q_des = np.asarray(q_des, dtype=np.float64).copy()
         self._send_command(self._q_des, self._kp, self._kd)
+        self.state.catch_up()  # the newest leg message's update, now that the command is out
         self._publish_own_estimate()
         leg = self.state.leg
         age_ms = (now - leg.received_at) * 1e3 if leg is not None else 0.0

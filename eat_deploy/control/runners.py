@@ -34,6 +34,8 @@ PHASE_SLEW_S = 0.0001
 PHASE_GAIN = 0.5
 #: ``on_step`` (dashboard) runs only when at least this much time is left before the next step
 ON_STEP_SLACK_S = 0.010
+#: the own estimate catches up on arrived leg data only when at least this much time is left before the step
+CATCH_UP_SLACK_S = 0.001
 
 
 def _drain(lc: lcm.LCM, fd: int, limit: int = 200) -> None:
@@ -79,6 +81,8 @@ def run_realtime(
             r, _, _ = select.select(fds, [], [], timeout)
             if fd in r:
                 lc.handle()
+                if next_t - clock() > CATCH_UP_SLACK_S:  # idle: the own estimate takes the leg data so far
+                    ctrl.state.catch_up()
             if stdin_fd is not None and stdin_fd in r:
                 line = os.read(stdin_fd, 1024)
                 if not line:

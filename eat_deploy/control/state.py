@@ -11,7 +11,7 @@ packet must never stop the controller, and a stream of them shows up as stale st
 sequence number of its own); telemetry reports the one each command was computed from.
 
 With a :class:`sim_twin.own_estimator.StreamEstimate` (``velocity``), every accepted
-``leg_control_data`` also updates the controller's own velocity estimate with the latest
+``leg_control_data`` also goes to the controller's own velocity estimate with the latest
 ``microstrain`` sample, in arrival order, from the message as sent (``eat-deploy replay estimate``
 recomputes it from a log the same way).
 """
@@ -104,6 +104,8 @@ class StateStore:
         self.lc = lc
         #: the own velocity estimate, updated on every accepted leg message (None: not computed)
         self.velocity = velocity
+        #: accepted leg messages (with the IMU sample of their arrival) the estimate has not taken yet
+        self._pending: list[tuple[dict, tuple | None]] = []
         #: encoder zero offsets (measured - true), removed from every q before anyone sees it
         self.joint_offsets = joint_offsets
         self.clock = clock
@@ -163,8 +165,8 @@ class StateStore:
             self.leg_sequence,
             wall,
         )
-        if self.velocity is not None:
-            self.velocity.on_leg(m)
+        if self.velocity is not None:  # the update itself waits for catch_up(): off the path to the command
+            self._pending.append((m, self.velocity.imu))
 
     def _on_imu(self, channel: str, data: bytes) -> None:
         now = self.clock()
@@ -238,6 +240,20 @@ class StateStore:
             self.on_status(status)
 
     # --- queries --------------------------------------------------------------------------------
+    def catch_up(self, keep: int = 0) -> None:
+        """Update the own estimate with the pending leg messages, in arrival order, each with the IMU sample of its
+        arrival, all but the newest ``keep``: the controller keeps the newest one's update for after its command,
+        and the runner catches up in its idle time."""
+        n = len(self._pending) - keep
+        if n <= 0 or self.velocity is None:
+            return
+        latest = self.velocity.imu
+        for m, imu in self._pending[:n]:
+            self.velocity.imu = imu
+            self.velocity.on_leg(m)
+        self.velocity.imu = latest
+        del self._pending[:n]
+
     def imu_received_at(self) -> float | None:
         return None if self.imu is None else self.imu.received_at
 

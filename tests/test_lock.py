@@ -61,13 +61,20 @@ def test_every_declared_dependency_is_pinned_within_its_range():
             f"requirements.lock pins {name}=={pins[name]}, outside pyproject.toml's {req}"
 
 
+def _vendored(dist) -> bool:
+    """A package's private copy of another (ray ships psutil and colorama in ray/thirdparty_files/ and puts that
+    folder on sys.path when imported): not installed by pip, not the lock's business."""
+    path = getattr(dist, "_path", None)
+    return path is not None and "thirdparty_files" in Path(path).parts
+
+
 def test_this_environment_is_the_lock():
     """Every installed distribution is pinned, at its installed version (a local label like +cpu aside)."""
     pins = locked()
     drift = []
     for dist in metadata.distributions():
         name = canonicalize_name(dist.metadata["Name"])
-        if name in NOT_LOCKED:
+        if name in NOT_LOCKED or _vendored(dist):
             continue
         version = Version(Version(dist.version).public)
         if pins.get(name) != version:

@@ -124,6 +124,25 @@ def test_a_damaged_manifest_is_one_line(tmp_path):
         registry.load_manifest(tmp_path)
 
 
+def test_committed_v3_experts_load_observe_the_own_estimate_and_passed_their_gate():
+    """The v3 campaign's bundle: every committed expert loads, takes layout v1+command on the own estimate, has
+    its card, and its recorded gate passed; the manifest lists exactly the folders there."""
+    from eat_deploy.control.policy_step import ObsSpec
+
+    folder = registry.EXPERTS_DIR.parent / "experts-v3"
+    man = registry.load_manifest(folder)
+    if not man["experts"]:
+        pytest.skip("no v3 experts committed yet")
+    assert man["task"] == "v3"
+    assert {r["name"] for r in man["experts"]} == {p.name for p in folder.iterdir() if p.is_dir()}
+    for r in man["experts"]:
+        pol = load_policy(folder / r["checkpoint"])
+        assert ObsSpec.of(pol) == ObsSpec("v1+command", "own") and pol.config["embodiment"] == r["shape"]
+        assert pol.config["gate"]["pass"] and pol.config["gate"]["velocity_source"] == "own"
+        assert (folder / r["checkpoint"] / "card.md").is_file()
+        assert pol.act(np.zeros((1, 48), np.float32)).shape == (1, 12)
+
+
 def test_committed_experts_load():
     """Every expert in the committed registry loads with safetensors and has a gate record."""
     man = registry.load_manifest(registry.EXPERTS_DIR)

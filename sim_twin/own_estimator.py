@@ -33,8 +33,9 @@ Per update (``dt``: the robot's 2 ms leg-data period in ``run``, the physics ste
 
 The robot's filter also has the four foot positions in its state; their rows carry the same leg
 kinematics as the velocity rows, and keeping them would make each update a (3, 6, 6) covariance
-recursion per robot, which NumPy cannot do within the controller's budget (docs/twin.md, "The own
-estimate", has the costs).
+recursion per robot: the robot's filter with one covariance shared by every robot already costs 175 µs an
+update for one robot in NumPy, more than this whole update (docs/twin.md, "The own estimate", has the
+costs).
 """
 
 from __future__ import annotations

@@ -20,7 +20,9 @@ the fixed forward command, what the bundled experts were trained on.  ``"v2"``
 (:meth:`EnvConfig.v2`, :meth:`Randomization.v2`): native PD, sampled velocity commands in the
 observation (layout v2: the command, no linear velocity), transfer randomisation
 (``sim_twin.randomization``) and gait terms (swing clearance scaled to the tibia, foot slip, a
-trot-like contact pattern, stand still on zero).
+trot-like contact pattern, stand still on zero).  ``"v3"`` (:meth:`EnvConfig.v3`): task v2 on layout
+v1+command, the base velocity from the own contact-aided estimate (``estimator="own"``, computed over the
+recorded substeps of each rollout), a privileged critic and rebalanced gait and stand rewards.
 
 Contacts are read kinematically (flat ground at z = 0): a foot is in contact when its sphere
 centre is within ``contact_margin`` of the ground, the trunk touches when the lowest corner

@@ -46,7 +46,7 @@ import numpy as np
 
 from sim_twin import kinematics, robot
 from sim_twin.contact import ContactDetector, ContactParams, normal_force
-from sim_twin.estimator import CONTROLLER_DT, GRAVITY, KFParams, _skew, quat_to_rot, quat_to_rpy
+from sim_twin.estimator import CONTROLLER_DT, GRAVITY, Estimate, KFParams, _skew, quat_to_rot, quat_to_rpy
 from sim_twin.kinematics import leg_trig
 
 _P0 = 1.0  # initial velocity variance [(m/s)^2]: the first trusted feet set the estimate
@@ -68,16 +68,9 @@ class OwnParams:
 
 
 @dataclass
-class OwnEstimate:
-    """One update's estimate for every robot (each (B, n)); the fields of ``state_estimator_lcmt``."""
+class OwnEstimate(Estimate):
+    """The robot estimator's fields (``state_estimator_lcmt``, each (B, n)) and each foot's contact trust."""
 
-    position: np.ndarray
-    v_world: np.ndarray
-    v_body: np.ndarray
-    rpy: np.ndarray
-    omega_body: np.ndarray
-    omega_world: np.ndarray
-    quat: np.ndarray
     trust: np.ndarray = field(default_factory=lambda: np.zeros((1, 4)))
 
 

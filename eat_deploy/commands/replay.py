@@ -71,9 +71,16 @@ def replay(
     console = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 160)
     if republish and (problem := network_refusal(lcm_url, allow_network)):  # before the log is read
         raise UserError(problem)
+    _exit_with(console, debug, lambda: _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop,
+                                               loops, check_policy, policy, tolerance, plot, export_mcap, export_csv,
+                                               twin, twin_params, embodiment, base, segment))
+
+
+
+def _exit_with(console, debug: bool, work) -> None:
+    """Exit with ``work()``'s code; an unexpected error is one line (with ``--debug``, its traceback)."""
     try:
-        code = _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop, loops, check_policy,
-                       policy, tolerance, plot, export_mcap, export_csv, twin, twin_params, embodiment, base, segment)
+        code = work()
     except (UserError, typer.Exit, KeyboardInterrupt):
         raise
     except Exception as exc:  # noqa: BLE001 - one line, never a traceback (unless --debug)
@@ -82,7 +89,6 @@ def replay(
         console.print(f"[bold red]error:[/] internal error: {type(exc).__name__}: {exc} (--debug for details)")
         raise typer.Exit(ExitCode.ERROR) from None
     raise typer.Exit(code)
-
 
 def _replay(console, log, json_out, republish, lcm_url, speed, channel, start, loop, loops, check_policy, policy,
             tolerance, plot, export_mcap, export_csv, twin, twin_params, embodiment, base, segment) -> int:
@@ -276,16 +282,7 @@ def estimate(
     from rich.console import Console
 
     console = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 160)
-    try:
-        code = _estimate(console, log, json_out, plot, embodiment)
-    except (UserError, typer.Exit, KeyboardInterrupt):
-        raise
-    except Exception as exc:  # noqa: BLE001 - one line, never a traceback (unless --debug)
-        if debug:
-            raise
-        console.print(f"[bold red]error:[/] internal error: {type(exc).__name__}: {exc} (--debug for details)")
-        raise typer.Exit(ExitCode.ERROR) from None
-    raise typer.Exit(code)
+    _exit_with(console, debug, lambda: _estimate(console, log, json_out, plot, embodiment))
 
 
 def _estimate(console, log, json_out, plot, embodiment) -> int:
